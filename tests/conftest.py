@@ -1,0 +1,23 @@
+"""Shared fixtures: real YCB meshes from the sibling `shared/` folder, when it is there."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def shared_meshes_dir() -> Path:
+    """`$VACGRASP_MESHES`, else `../shared/meshes` beside the repository."""
+    return Path(os.environ.get("VACGRASP_MESHES", REPO.parent / "shared" / "meshes"))
+
+
+@pytest.fixture(scope="session")
+def ycb_fixture_dir() -> Path:
+    path = shared_meshes_dir() / "ycb-fixture"
+    if not path.is_dir():
+        pytest.skip(f"YCB fixture meshes not found at {path} (set VACGRASP_MESHES to the meshes folder)")
+    return path

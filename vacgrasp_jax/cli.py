@@ -1,0 +1,570 @@
+"""The `vacgrasp` command line: thin wrappers over the library (quality, objects, show-grasp, demo).
+
+Every failure ends as one line `vacgrasp: error: …` on stderr: exit code 2 for bad input (arguments,
+mesh files, object names, output folders), 1 for failures while computing, 130 on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+import warnings
+import zlib
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+PROG = "vacgrasp"
+DEMO_CONE_DEG = 15.0
+EXIT_RUNTIME = 1
+EXIT_USAGE = 2
+EXIT_INTERRUPT = 130
+
+
+class CliError(Exception):
+    """A failure to report as one line; `code` is the exit status."""
+
+    def __init__(self, message: str, code: int = EXIT_USAGE):
+        super().__init__(message)
+        self.code = code
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports usage errors as one `vacgrasp: error:` line (no usage dump)."""
+
+    def error(self, message: str):  # noqa: D102 (argparse API)
+        raise CliError(message, EXIT_USAGE)
+
+
+def _error(message: str) -> None:
+    print(f"{PROG}: error: {' '.join(str(message).split())}", file=sys.stderr)
+
+
+def _progress(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    # One line per warning, without the source line Python's default format appends.
+    print(f"{PROG}: warning: {' '.join(str(message).split())}", file=sys.stderr)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Input validation helpers.
+
+
+def _vector(values: Sequence[float], name: str, nonzero: bool = False) -> np.ndarray:
+    """(3,) float64 from parsed values; finite, and not the zero vector when `nonzero`."""
+    vector = np.asarray(values, dtype=np.float64)
+    if vector.shape != (3,):
+        raise CliError(f"{name} needs 3 values, got {vector.size}")
+    if not np.all(np.isfinite(vector)):
+        raise CliError(f"{name} must be finite, got {vector.tolist()}")
+    if nonzero and not np.linalg.norm(vector) > 0.0:
+        raise CliError(f"{name} must not be the zero vector")
+    return vector
+
+
+def _finite(value: float, name: str) -> float:
+    if not math.isfinite(value):
+        raise CliError(f"{name} must be finite, got {value}")
+    return float(value)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _object_names(text: str | None) -> list[str]:
+    """Comma-separated embedded object names (all of them for None), checked and deduplicated."""
+    from vacgrasp_jax.objects import OBJECT_NAMES
+
+    if text is None:
+        return list(OBJECT_NAMES)
+    names = [name.strip() for name in text.split(",") if name.strip()]
+    if not names:
+        raise CliError("--objects is empty")
+    unknown = [name for name in names if name not in OBJECT_NAMES]
+    if unknown:
+        raise CliError(f"unknown object(s) {', '.join(unknown)}; known: {', '.join(OBJECT_NAMES)}")
+    return list(dict.fromkeys(names))
+
+
+def _embedded_mesh(name: str):
+    """(trimesh, Mesh) of one embedded object, built alone (faster than the whole default set)."""
+    from vacgrasp_jax.meshes import mesh_from_arrays
+    from vacgrasp_jax.objects import make_object
+
+    tm = make_object(name)
+    return tm, mesh_from_arrays(tm.vertices, tm.faces, units="m", name=name)
+
+
+def _resolve_mesh(spec: str, units: str):
+    """`Mesh` and a description for MESH: an existing file path, else an embedded object name."""
+    from vacgrasp_jax.meshes import MeshError, load_mesh
+    from vacgrasp_jax.objects import OBJECT_NAMES
+
+    path = Path(spec)
+    if path.exists():
+        if path.is_dir():
+            raise CliError(f"{spec}: is a folder, not a mesh file")
+        try:
+            mesh = load_mesh(path, units=units)
+        except MeshError as error:
+            raise CliError(str(error)) from None
+        except OSError as error:
+            raise CliError(f"{spec}: cannot read ({error.strerror or error})") from None
+        return mesh, f"{spec} (file, units {units})"
+    if spec in OBJECT_NAMES:
+        if units != "m":
+            raise CliError(
+                f"--units does not apply to the embedded object {spec!r} (it is in metres)"
+            )
+        return _embedded_mesh(spec)[1], f"{spec} (embedded object)"
+    looks_like_path = any(sep in spec for sep in ("/", os.sep)) or Path(spec).suffix != ""
+    if looks_like_path:
+        raise CliError(f"{spec}: file not found")
+    raise CliError(
+        f"{spec!r} is neither a mesh file nor an embedded object; known objects: "
+        f"{', '.join(OBJECT_NAMES)}"
+    )
+
+
+def _writable_dir(path: Path, what: str) -> Path:
+    """Create `path` (and parents) if needed and check that files can be written in it."""
+    if path.exists() and not path.is_dir():
+        raise CliError(f"{what} {path}: exists and is not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        # os.access is unreliable (root, ACLs, read-only mounts): try to write for real.
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as error:
+        raise CliError(f"{what} {path}: not writable ({error.strerror or error})") from None
+    return path
+
+
+def _writable_file(path: Path, what: str) -> Path:
+    if path.is_dir():
+        raise CliError(f"{what} {path}: is a folder")
+    _writable_dir(path.parent if str(path.parent) else Path("."), what)
+    return path
+
+
+def _pose_args(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray, float]:
+    center = _vector(args.center, "--center")
+    approach = _vector(args.approach, "--approach", nonzero=True)
+    roll = _finite(args.roll, "--roll")
+    return center, approach / np.linalg.norm(approach), roll
+
+
+# ---------------------------------------------------------------------------------------------------
+# Result formatting.
+
+
+def _result_dict(result) -> dict[str, Any]:
+    """A `GraspResult` (unbatched) as plain JSON types, SI units (areas in m²)."""
+    return {
+        "q": float(result.q),
+        "feasible": bool(result.feasible),
+        "pressure": float(result.pressure),
+        "contact_area": float(result.contact_area),
+        "vacuum_area": float(result.vacuum_area),
+        "n_contact": int(result.n_contact),
+        "wrench": [float(x) for x in np.asarray(result.wrench)],
+        "violation": float(result.violation),
+        "overflow": bool(result.overflow),
+    }
+
+
+def _format_result(info: dict[str, Any]) -> str:
+    wrench = ", ".join(f"{x:+.4f}" for x in info["wrench"])
+    rows = [
+        ("mesh", info["mesh"]),
+        ("center", "[" + ", ".join(f"{x:.4f}" for x in info["center"]) + "] m"),
+        ("approach", "[" + ", ".join(f"{x:.4f}" for x in info["approach"]) + "] (unit)"),
+        ("roll", f"{info['roll']:.4f} rad"),
+        ("solver", info["solver"]),
+        ("q", f"{info['q']:.4f}"),
+        ("feasible", "yes" if info["feasible"] else "no"),
+        ("pressure p", f"{info['pressure']:.4f}"),
+        ("contact area", f"{info['contact_area'] * 1e4:.3f} cm²"),
+        ("A_cov (Reg.V)", f"{info['vacuum_area'] * 1e4:.3f} cm²"),
+        ("contact triangles", str(info["n_contact"])),
+        ("wrench GW/A^G", f"[{wrench}] (Fx, Fy, Fz, Tz [m])"),
+        ("violation", f"{info['violation']:.3g}"),
+        (
+            "overflow",
+            "yes (culling dropped triangles; raise Settings.max_*)" if info["overflow"] else "no",
+        ),
+    ]
+    width = max(len(key) for key, _ in rows)
+    return "\n".join(f"{key:<{width}}  {value}" for key, value in rows)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Commands.
+
+
+def _cmd_quality(args: argparse.Namespace) -> int:
+    center, approach, roll = _pose_args(args)
+    mesh, description = _resolve_mesh(args.mesh, args.units)
+    if args.solver == "clarabel":
+        try:
+            # Lazy: the Clarabel reference is optional for everything else.
+            from vacgrasp_jax.reference import grasp_quality_reference
+        except ImportError as error:
+            raise CliError(f"--solver clarabel is not available ({error})", EXIT_RUNTIME) from None
+        result = grasp_quality_reference(mesh, center, approach, roll=roll)
+    else:
+        from vacgrasp_jax.quality import grasp_quality
+
+        result = grasp_quality(mesh, center, approach, roll=roll)
+    info = {
+        "mesh": description,
+        "center": center.tolist(),
+        "approach": approach.tolist(),
+        "roll": roll,
+        "solver": args.solver,
+        **_result_dict(result),
+    }
+    print(json.dumps(info) if args.json else _format_result(info))
+    return 0
+
+
+def _object_rows() -> list[dict[str, Any]]:
+    from vacgrasp_jax.meshes import mesh_extent, nsvr, nsvr_class
+    from vacgrasp_jax.objects import default_objects
+
+    rows = []
+    for name, mesh in default_objects().items():
+        value = nsvr(mesh)
+        rows.append(
+            {
+                "name": name,
+                "faces": int(np.asarray(mesh.valid).sum()),
+                "extent_mm": [round(float(x) * 1e3, 1) for x in mesh_extent(mesh)],
+                "nsvr": round(value, 3),
+                "class": nsvr_class(value),
+            }
+        )
+    return rows
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
+    lines = [
+        "  ".join(
+            h.ljust(w) if i == 0 else h.rjust(w)
+            for i, (h, w) in enumerate(zip(header, widths, strict=True))
+        )
+    ]
+    lines.append("  ".join("-" * w for w in widths))
+    for row in rows:
+        lines.append(
+            "  ".join(
+                c.ljust(w) if i == 0 else c.rjust(w)
+                for i, (c, w) in enumerate(zip(row, widths, strict=True))
+            )
+        )
+    return "\n".join(lines)
+
+
+def _cmd_objects(args: argparse.Namespace) -> int:
+    rows = _object_rows()
+    if args.json:
+        print(json.dumps(rows))
+        return 0
+    body = [
+        [
+            r["name"],
+            str(r["faces"]),
+            "×".join(f"{x:.0f}" for x in r["extent_mm"]),
+            f"{r['nsvr']:.2f}",
+            r["class"],
+        ]
+        for r in rows
+    ]
+    print(_table(["object", "faces", "extent [mm]", "NSVR", "class"], body))
+    return 0
+
+
+def _cmd_show_grasp(args: argparse.Namespace) -> int:
+    center, approach, roll = _pose_args(args)
+    out = _writable_file(Path(args.out), "--out")
+    mesh, description = _resolve_mesh(args.mesh, args.units)
+    from vacgrasp_jax.viz import plot_grasp
+
+    plot_grasp(mesh, center, approach, roll=roll, path=out, title=description)
+    print(out)
+    return 0
+
+
+class _CompileClock:
+    """Seconds JAX spent tracing, lowering and compiling, from `jax.monitoring` duration events.
+
+    The listener is registered once per process (jax.monitoring has no public unregister), and only
+    sums events while a clock is running.
+    """
+
+    _registered = False
+    _active: list[_CompileClock] = []
+
+    def __init__(self):
+        self.seconds = 0.0
+
+    @classmethod
+    def _listener(cls, event: str, duration: float, **_: Any) -> None:
+        if event.startswith("/jax/core/compile/"):
+            for clock in cls._active:
+                clock.seconds += duration
+
+    def __enter__(self) -> _CompileClock:
+        if not _CompileClock._registered:
+            import jax.monitoring
+
+            jax.monitoring.register_event_duration_secs_listener(_CompileClock._listener)
+            _CompileClock._registered = True
+        _CompileClock._active.append(self)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        _CompileClock._active.remove(self)
+
+
+def _object_seed(seed: int, name: str) -> int:
+    # Per-object streams keyed by name: an object's grasps do not depend on which others are run.
+    return int(np.random.SeedSequence([seed, zlib.crc32(name.encode())]).generate_state(1)[0])
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    import jax
+
+    from vacgrasp_jax.meshes import nsvr, nsvr_class
+    from vacgrasp_jax.quality import grasp_quality
+    from vacgrasp_jax.sampling import sample_surface_grasps
+    from vacgrasp_jax.types import Gripper, Settings
+    from vacgrasp_jax.viz import plot_grasp
+
+    names = _object_names(args.objects)
+    out = _writable_dir(Path(args.out), "--out")
+    gripper, settings = Gripper(), Settings()
+    cone = math.radians(DEMO_CONE_DEG)
+    start = time.perf_counter()
+    _progress(
+        f"{PROG} demo: {len(names)} objects × {args.grasps} grasps (cone {DEMO_CONE_DEG:g}°, "
+        f"seed {args.seed}) on {jax.devices()[0].platform}; output in {out}"
+    )
+
+    records = []
+    for index, name in enumerate(names, 1):
+        tm, mesh = _embedded_mesh(name)
+        centers, approaches = sample_surface_grasps(
+            tm, args.grasps, _object_seed(args.seed, name), cone_angle=cone
+        )
+        with _CompileClock() as clock:
+            t0 = time.perf_counter()
+            result = jax.block_until_ready(
+                grasp_quality(mesh, centers, approaches, gripper, settings=settings)
+            )
+            wall = time.perf_counter() - t0
+        result = jax.device_get(result)
+        run = max(wall - clock.seconds, 1e-9)
+        q = np.asarray(result.q)
+        best = int(np.argmax(q))
+        figure = f"best_{name}.png"
+        t1 = time.perf_counter()
+        plot_grasp(
+            mesh,
+            centers[best],
+            approaches[best],
+            gripper,
+            path=out / figure,
+            title=f"{name}: best of {args.grasps} grasps",
+            settings=settings,
+        )
+        plot_s = time.perf_counter() - t1
+        value = nsvr(mesh)
+        record = {
+            "name": name,
+            "faces": int(np.asarray(mesh.valid).sum()),
+            "bucket": mesh.n_faces,
+            "nsvr": value,
+            "class": nsvr_class(value),
+            "best_q": float(q[best]),
+            "mean_q": float(q.mean()),
+            "feasible_fraction": float(np.mean(result.feasible)),
+            "overflow_fraction": float(np.mean(result.overflow)),
+            "grasps_per_s": args.grasps / run,
+            "run_s": run,
+            "compile_s": clock.seconds,
+            "plot_s": plot_s,
+            "plot_compile_s": plot_clock.seconds,
+            "best_grasp": {
+                "center": centers[best].tolist(),
+                "approach": approaches[best].tolist(),
+                **_result_dict(jax.tree.map(lambda x, i=best: x[i], result)),
+            },
+            "figure": figure,
+        }
+        records.append(record)
+        compiled = f" (+ compile {clock.seconds:.1f} s)" if clock.seconds > 0.05 else ""
+        plot_compiled = f" incl. compile {plot_clock.seconds:.1f} s" if plot_clock.seconds > 0.05 else ""
+        _progress(
+            f"[{index}/{len(names)}] {name}: {args.grasps} grasps in {run:.2f} s{compiled}, "
+            f"best q {record['best_q']:.3f}, plot {plot_s:.1f} s{plot_compiled}"
+        )
+
+    total = time.perf_counter() - start
+    summary = {
+        "command": "demo",
+        "grasps": args.grasps,
+        "seed": args.seed,
+        "cone_deg": DEMO_CONE_DEG,
+        "gripper": _dataclass_dict(gripper),
+        "settings": _dataclass_dict(settings),
+        "platform": jax.devices()[0].platform,
+        "total_s": total,
+        "objects": records,
+    }
+    (out / "results.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+    print(
+        f"vacgrasp demo: {args.grasps} grasps per object, approach cone {DEMO_CONE_DEG:g}°, "
+        f"seed {args.seed}.\n"
+        "grasps/s: one batched grasp_quality call per object, excluding JIT compile time "
+        "(jax.monitoring compile events subtracted)."
+    )
+    body = [
+        [
+            r["name"],
+            f"{r['nsvr']:.2f}",
+            r["class"],
+            f"{r['best_q']:.3f}",
+            f"{r['mean_q']:.3f}",
+            f"{100 * r['feasible_fraction']:.0f}",
+            f"{r['grasps_per_s']:.0f}",
+        ]
+        for r in records
+    ]
+    print(_table(["object", "NSVR", "class", "best q", "mean q", "feasible %", "grasps/s"], body))
+    compile_total = sum(r["compile_s"] + r["plot_compile_s"] for r in records)
+    print(
+        f"total {total:.1f} s (of which JIT compile {compile_total:.1f} s); "
+        f"results in {out / 'results.json'}"
+    )
+    return 0
+
+
+def _dataclass_dict(value) -> dict[str, Any]:
+    import dataclasses
+
+    return {f.name: getattr(value, f.name) for f in dataclasses.fields(value)}
+
+
+# ---------------------------------------------------------------------------------------------------
+# Parser and entry point.
+
+
+def _add_pose(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "mesh",
+        metavar="MESH",
+        help="mesh file (obj, stl, ply, ...) or embedded object name (`vacgrasp objects`)",
+    )
+    parser.add_argument(
+        "--center",
+        nargs=3,
+        type=float,
+        required=True,
+        metavar=("X", "Y", "Z"),
+        help="contact point c in the mesh frame [m]",
+    )
+    parser.add_argument(
+        "--approach",
+        nargs=3,
+        type=float,
+        required=True,
+        metavar=("DX", "DY", "DZ"),
+        help="approach direction d, into the object (any length > 0)",
+    )
+    parser.add_argument(
+        "--roll", type=float, default=0.0, help="pad roll about d [rad] (default 0)"
+    )
+    parser.add_argument(
+        "--units",
+        choices=("m", "mm"),
+        default="m",
+        help="unit of the mesh file's coordinates (default m)",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The `vacgrasp` argument parser (usage errors raise `CliError`)."""
+    parser = _Parser(prog=PROG, description="Grasp quality of a soft vacuum gripper (JAX).")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    quality = commands.add_parser("quality", help="grasp quality of one grasp on a mesh")
+    _add_pose(quality)
+    quality.add_argument(
+        "--solver",
+        choices=("jax", "clarabel"),
+        default="jax",
+        help="jax: the jit-compiled kernel; clarabel: exact QP on the host",
+    )
+    quality.add_argument("--json", action="store_true", help="print one JSON object (SI units)")
+    quality.set_defaults(run=_cmd_quality)
+
+    objects = commands.add_parser("objects", help="list the embedded objects")
+    objects.add_argument("--json", action="store_true", help="print a JSON list")
+    objects.set_defaults(run=_cmd_objects)
+
+    show = commands.add_parser("show-grasp", help="save a picture of one grasp (GCS, like Fig. 5)")
+    _add_pose(show)
+    show.add_argument("--out", default="grasp.png", help="PNG file to write (default grasp.png)")
+    show.set_defaults(run=_cmd_show_grasp)
+
+    demo = commands.add_parser("demo", help="score random grasps on every embedded object")
+    demo.add_argument("--grasps", type=_positive_int, default=300, help="grasps per object (300)")
+    demo.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    demo.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    demo.add_argument(
+        "--objects",
+        default=None,
+        help="comma-separated object names (default: all embedded objects)",
+    )
+    demo.set_defaults(run=_cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run `vacgrasp` with `argv` (default sys.argv[1:]); returns the exit status."""
+    try:
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            args = build_parser().parse_args(argv)
+            return args.run(args)
+    except CliError as error:
+        _error(error)
+        return error.code
+    except SystemExit as exit_:  # --help / --version from argparse
+        return exit_.code if isinstance(exit_.code, int) else 0
+    except KeyboardInterrupt:
+        _error("interrupted")
+        return EXIT_INTERRUPT
+    except Exception as error:  # noqa: BLE001 — the CLI promises one line, never a traceback
+        _error(f"{type(error).__name__}: {error}")
+        return EXIT_RUNTIME

@@ -1,0 +1,75 @@
+"""Frames, safe vector maths and the ray–triangle kernel used by deformation tracking."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+# A finite stand-in for "no hit": finite so that gradients through `min`/`where` stay NaN-free.
+NO_HIT = 1e3
+
+
+def safe_norm(x: jax.Array, axis: int = -1, keepdims: bool = False) -> jax.Array:
+    """‖x‖ with a zero (not NaN) gradient at x = 0."""
+    sq = jnp.sum(x * x, axis=axis, keepdims=keepdims)
+    positive = sq > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def normalize(x: jax.Array, axis: int = -1) -> jax.Array:
+    """x / ‖x‖, and 0 for x = 0, with finite gradients everywhere."""
+    n = safe_norm(x, axis=axis, keepdims=True)
+    return x / jnp.where(n > 0, n, 1.0)
+
+
+def frame_from_approach(approach: jax.Array, roll: jax.Array | float = 0.0) -> jax.Array:
+    """(3, 3) rotation whose rows are the GCS x, y, z axes in WCS.
+
+    z is the approach direction (into the object). The x axis is the world axis least aligned with
+    z, projected onto the pad plane, then turned by `roll` about z: quality is roll-invariant up to
+    discretisation (round pad), the depth patch is not.
+    """
+    z = normalize(approach)
+    # World x unless z is close to it; the switch only rotates the pad about z.
+    helper = jnp.where(jnp.abs(z[0]) < 0.9, jnp.array([1.0, 0.0, 0.0]), jnp.array([0.0, 1.0, 0.0]))
+    x = normalize(helper - jnp.dot(helper, z) * z)
+    y = jnp.cross(z, x)
+    c, s = jnp.cos(roll), jnp.sin(roll)
+    return jnp.stack([c * x + s * y, -s * x + c * y, z])
+
+
+def vertical_ray_heights(
+    points_xy: jax.Array, triangles: jax.Array, valid: jax.Array, z_min: float, z_max: float
+) -> tuple[jax.Array, jax.Array]:
+    """First hit of rays cast along +z from (x, y, z_min) up to z_max.
+
+    All rays are parallel to z, so the test is a 2-D point-in-triangle test plus a barycentric
+    height — cheaper than Möller–Trumbore and exact for this case. Shared edges count as inside
+    for both neighbours so that rays through an edge never slip through.
+
+    Args:
+      points_xy: (n_rays, 2) ray positions in the frame of `triangles` [m].
+      triangles: (n_tri, 3, 3) triangle vertices in the same frame [m].
+      valid: (n_tri,) bool, triangles to consider.
+    Returns:
+      height: (n_rays,) z of the first hit, NO_HIT where there is none [m].
+      hit: (n_rays,) bool.
+    """
+    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+
+    def cross2(u, v):
+        return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+    area2 = cross2(b[:, :2] - a[:, :2], c[:, :2] - a[:, :2])  # (n_tri,) twice the signed xy area
+    usable = valid & (jnp.abs(area2) > 1e-14)
+    inv = 1.0 / jnp.where(usable, area2, 1.0)
+    p = points_xy[:, None, :]  # (n_rays, 1, 2)
+    wa = cross2(b[None, :, :2] - p, c[None, :, :2] - p) * inv
+    wb = cross2(c[None, :, :2] - p, a[None, :, :2] - p) * inv
+    wc = 1.0 - wa - wb
+    eps = 1e-6
+    inside = (wa >= -eps) & (wb >= -eps) & (wc >= -eps) & usable[None, :]
+    z = wa * a[None, :, 2] + wb * b[None, :, 2] + wc * c[None, :, 2]
+    hit = inside & (z >= z_min) & (z <= z_max)
+    height = jnp.min(jnp.where(hit, z, NO_HIT), axis=1)
+    return height, jnp.any(hit, axis=1)

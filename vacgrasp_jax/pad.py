@@ -1,0 +1,118 @@
+"""Step 1: the pad model — vertices on spokes × rings, triangles, Reg.V (paper IV-A, Fig. 4).
+
+The layout is static host data (NumPy): it depends only on the `Gripper`, never on a grasp.
+Rings are placed by *rest arc length* from the pad centre, so deformation tracking can place each
+ring on the surface at the same arc length (the pad does not stretch, (4)) and Reg.V membership is a
+fixed property of each triangle: Reg.V ends exactly at a ring of arc length r_v.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+from flax import struct
+
+from vacgrasp_jax.types import Gripper
+
+
+@struct.dataclass
+class PadLayout:
+    """Static pad topology (all NumPy, hashable by identity through the gripper cache).
+
+    Attributes:
+      spoke_angles: (n_spokes,) θ of each spoke [rad].
+      ring_arcs: (n_rings,) rest arc length of each ring, excluding the centre [m].
+      profile_radii: (n_profile,) radii of the rays cast along each spoke [m], from 0 to r_G.
+      arc_length: (n_vertices,) rest arc length of each vertex; vertex 0 is the centre.
+      triangles: (n_triangles, 3) vertex indices, wound so the rest normal is +z.
+      in_vacuum: (n_triangles,) bool, triangle in Reg.V.
+    """
+
+    spoke_angles: np.ndarray = struct.field(pytree_node=False)
+    ring_arcs: np.ndarray = struct.field(pytree_node=False)
+    profile_radii: np.ndarray = struct.field(pytree_node=False)
+    arc_length: np.ndarray = struct.field(pytree_node=False)
+    triangles: np.ndarray = struct.field(pytree_node=False)
+    in_vacuum: np.ndarray = struct.field(pytree_node=False)
+
+    @property
+    def n_spokes(self) -> int:
+        return len(self.spoke_angles)
+
+    @property
+    def n_rings(self) -> int:
+        return len(self.ring_arcs)
+
+    @property
+    def n_vertices(self) -> int:
+        return len(self.arc_length)
+
+    @property
+    def n_triangles(self) -> int:
+        return len(self.triangles)
+
+
+def vertex_index(spoke: np.ndarray, ring: np.ndarray, n_rings: int) -> np.ndarray:
+    """Index of the vertex on `spoke` at ring `ring` (1-based; ring 0 is the shared centre)."""
+    return np.where(ring == 0, 0, 1 + spoke * n_rings + (ring - 1))
+
+
+@functools.lru_cache(maxsize=32)
+def pad_layout(gripper: Gripper) -> PadLayout:
+    """Build the pad for `gripper`: spokes every ≤ Δθ, rings every ≤ min(Δr, Δd) of arc length."""
+    n_spokes = math.ceil(2 * math.pi / gripper.spoke_step - 1e-9)
+    step = min(gripper.radial_step, gripper.link_step)
+    r_v, r_g = gripper.vacuum_radius, gripper.pad_radius
+    n_inner = math.ceil(r_v / step - 1e-9)
+    n_outer = math.ceil((r_g - r_v) / step - 1e-9)
+    ring_arcs = np.concatenate(
+        [
+            r_v * np.arange(1, n_inner + 1) / n_inner,
+            r_v + (r_g - r_v) * np.arange(1, n_outer + 1) / max(n_outer, 1),
+        ]
+    )
+    n_rings = len(ring_arcs)
+    spoke_angles = 2 * math.pi * np.arange(n_spokes) / n_spokes
+    n_profile = math.ceil(r_g / gripper.profile_step - 1e-9)
+    profile_radii = r_g * np.arange(n_profile + 1) / n_profile
+
+    arc_length = np.concatenate([[0.0], np.tile(ring_arcs, n_spokes)])
+    s = np.arange(n_spokes)
+    s_next = (s + 1) % n_spokes
+    tris = [
+        np.stack(
+            [
+                np.zeros(n_spokes, int),
+                vertex_index(s, 1, n_rings),
+                vertex_index(s_next, 1, n_rings),
+            ],
+            1,
+        )
+    ]
+    for k in range(1, n_rings):
+        a, b = vertex_index(s, k, n_rings), vertex_index(s, k + 1, n_rings)
+        c, d = vertex_index(s_next, k + 1, n_rings), vertex_index(s_next, k, n_rings)
+        tris.append(np.stack([a, b, c], 1))
+        tris.append(np.stack([a, c, d], 1))
+    triangles = np.concatenate(tris).astype(np.int32)
+
+    # Winding check on the rest disk: every normal must be +z.
+    rest = rest_vertices(spoke_angles, ring_arcs)
+    e1, e2 = (
+        rest[triangles[:, 1]] - rest[triangles[:, 0]],
+        rest[triangles[:, 2]] - rest[triangles[:, 0]],
+    )
+    assert np.all(np.cross(e1, e2)[:, 2] > 0), "pad triangles must be wound counter-clockwise"
+
+    in_vacuum = np.all(arc_length[triangles] <= r_v * (1 + 1e-9), axis=1)
+    return PadLayout(spoke_angles, ring_arcs, profile_radii, arc_length, triangles, in_vacuum)
+
+
+def rest_vertices(spoke_angles: np.ndarray, ring_arcs: np.ndarray) -> np.ndarray:
+    """(n_vertices, 3) the flat pad at rest in GCS [m]: the disk z = 0."""
+    r = np.tile(ring_arcs, len(spoke_angles))
+    theta = np.repeat(spoke_angles, len(ring_arcs))
+    ring = np.stack([r * np.cos(theta), r * np.sin(theta), np.zeros_like(r)], 1)
+    return np.concatenate([np.zeros((1, 3)), ring])

@@ -1,0 +1,160 @@
+"""Pytree types shared by the pipeline stages.
+
+Everything that sets an array shape is a static (hashable) field, so a change of gripper or of
+numerical settings recompiles, while a change of mesh of the same size bucket or of grasp pose does not.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+from flax import struct
+
+
+@struct.dataclass
+class Gripper:
+    """The soft vacuum gripper (paper IV-A, IV-H); SI units.
+
+    Attributes:
+      vacuum_radius: r_v [m], radius of the vacuum region Reg.V, measured as arc length on the pad.
+      pad_radius: r_G [m], radius of the gripping pad (the base's round footprint, restriction (3)).
+      band_height: H [m], how far pad points may move along the approach relative to the pad centre
+        (restriction (2)); the band is anchored at the pad centre's surface hit, see `projection`.
+      spoke_step: Δθ [rad], the largest angle between neighbouring spokes.
+      radial_step: Δr [m], the largest radial step between neighbouring vertices (restriction (6)).
+      link_step: Δd [m], the longest link between neighbouring vertices (restriction (7)).
+      friction: μ, pad–object friction coefficient.
+      weight_spread: σ_W, each triangle weight lies in [1 − σ_W, 1 + σ_W] (28).
+      profile_step: [m] spacing of the rays cast along each spoke to sample the surface profile.
+      infeasible_penalty: κ, weight of the wrench-limit violation in the elastic QP (see `qp`).
+    """
+
+    vacuum_radius: float = struct.field(pytree_node=False, default=0.020)
+    pad_radius: float = struct.field(pytree_node=False, default=0.025)
+    band_height: float = struct.field(pytree_node=False, default=0.030)
+    spoke_step: float = struct.field(pytree_node=False, default=0.045 * math.pi)
+    radial_step: float = struct.field(pytree_node=False, default=0.002)
+    link_step: float = struct.field(pytree_node=False, default=0.002)
+    friction: float = struct.field(pytree_node=False, default=0.5)
+    weight_spread: float = struct.field(pytree_node=False, default=0.1)
+    profile_step: float = struct.field(pytree_node=False, default=0.001)
+    infeasible_penalty: float = struct.field(pytree_node=False, default=10.0)
+
+    def __post_init__(self):
+        checks = {
+            "vacuum_radius": self.vacuum_radius > 0,
+            "pad_radius": self.pad_radius >= self.vacuum_radius,
+            "band_height": self.band_height > 0,
+            "spoke_step": 0 < self.spoke_step <= math.pi / 2,
+            "radial_step": self.radial_step > 0,
+            "link_step": self.link_step > 0,
+            "friction": self.friction >= 0,
+            "weight_spread": 0 <= self.weight_spread < 1,
+            "profile_step": 0 < self.profile_step < self.link_step,
+            "infeasible_penalty": self.infeasible_penalty > 0,
+        }
+        for name, ok in checks.items():
+            if not (ok and math.isfinite(getattr(self, name))):
+                raise ValueError(f"Gripper: invalid {name}={getattr(self, name)!r}")
+
+    @property
+    def pad_area(self) -> float:
+        """A^G = π r_G² [m²], the area the vacuum force acts on (22)."""
+        return math.pi * self.pad_radius**2
+
+    @property
+    def vacuum_area(self) -> float:
+        """A^{Reg.V} = π r_v² [m²] (5)."""
+        return math.pi * self.vacuum_radius**2
+
+
+@struct.dataclass
+class Settings:
+    """Numerical settings of the JAX kernels (not physics).
+
+    Attributes:
+      qp_iterations: ADMM iterations of the weight QP (the paper solves "within 100 iterations").
+      max_candidates: triangles kept per grasp after culling to the pad's cylinder.
+      max_spoke_candidates: triangles kept per spoke after culling to the spoke's strip.
+      batch_size: grasps evaluated together inside `lax.map` for batched calls.
+    """
+
+    qp_iterations: int = struct.field(pytree_node=False, default=150)
+    max_candidates: int = struct.field(pytree_node=False, default=2048)
+    max_spoke_candidates: int = struct.field(pytree_node=False, default=96)
+    batch_size: int = struct.field(pytree_node=False, default=32)
+
+
+@struct.dataclass
+class Mesh:
+    """A triangle mesh as fixed-shape arrays (faces padded to a size bucket). WCS, metres.
+
+    Attributes:
+      triangles: (n_faces, 3, 3) vertex positions of each face [m]; padded faces are all zeros.
+      valid: (n_faces,) bool, False for padding.
+      centers: (n_faces, 3) centre of each face's bounding sphere [m].
+      radii: (n_faces,) bounding-sphere radius [m]; negative for padding so culling drops it.
+    """
+
+    triangles: jax.Array
+    valid: jax.Array
+    centers: jax.Array
+    radii: jax.Array
+
+    @property
+    def n_faces(self) -> int:
+        return self.triangles.shape[0]
+
+
+@struct.dataclass
+class PadContact:
+    """The pad after deformation tracking, in the gripper frame (GCS) of one grasp.
+
+    Attributes:
+      vertices: (n_vertices, 3) pad vertex positions in GCS [m].
+      vertex_contact: (n_vertices,) bool, vertex lies on the surface under restrictions (2)–(7).
+      arc_length: (n_vertices,) rest arc length from the pad centre [m] (static layout).
+      triangle_contact: (n_triangles,) bool, all three vertices in contact.
+      in_vacuum: (n_triangles,) bool, triangle lies in Reg.V (all vertices at arc length ≤ r_v).
+      frame: (3, 3) rows are the GCS x, y, z axes in WCS.
+      center: (3,) WCS origin of the GCS (the grasp's contact point) [m].
+      overflow: () bool, culling dropped candidate triangles (raise `Settings.max_*`).
+    """
+
+    vertices: jax.Array
+    vertex_contact: jax.Array
+    arc_length: jax.Array
+    triangle_contact: jax.Array
+    in_vacuum: jax.Array
+    frame: jax.Array
+    center: jax.Array
+    overflow: jax.Array
+
+
+@struct.dataclass
+class GraspResult:
+    """Grasp quality and what produced it. Batched calls add a leading batch axis to every field.
+
+    Attributes:
+      q: () grasp quality in (0, 1], eq. (11) (penalised when infeasible, see `qp`).
+      feasible: () bool, some weights W satisfy the wrench limits (22)–(28).
+      pressure: () normalised pressure p of eq. (17), in [0, 1].
+      contact_area: () area of all pad triangles in contact [m²].
+      vacuum_area: () A^cov, area of contact triangles in Reg.V [m²] (5).
+      n_contact: () number of pad triangles in contact.
+      wrench: (4,) G W / A^G, the normalised (F_x, F_y, F_z, T_z) at the optimal weights
+        (T_z in metres, as in eq. (11)).
+      violation: () largest normalised wrench-limit violation at the optimal weights.
+      overflow: () bool, culling dropped candidate triangles; the result may be wrong.
+    """
+
+    q: jax.Array
+    feasible: jax.Array
+    pressure: jax.Array
+    contact_area: jax.Array
+    vacuum_area: jax.Array
+    n_contact: jax.Array
+    wrench: jax.Array
+    violation: jax.Array
+    overflow: jax.Array
