@@ -386,17 +386,18 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         q = np.asarray(result.q)
         best = int(np.argmax(q))
         figure = f"best_{name}.png"
-        t1 = time.perf_counter()
-        plot_grasp(
-            mesh,
-            centers[best],
-            approaches[best],
-            gripper,
-            path=out / figure,
-            title=f"{name}: best of {args.grasps} grasps",
-            settings=settings,
-        )
-        plot_s = time.perf_counter() - t1
+        with _CompileClock() as plot_clock:
+            t1 = time.perf_counter()
+            plot_grasp(
+                mesh,
+                centers[best],
+                approaches[best],
+                gripper,
+                path=out / figure,
+                title=f"{name}: best of {args.grasps} grasps",
+                settings=settings,
+            )
+            plot_s = time.perf_counter() - t1
         value = nsvr(mesh)
         record = {
             "name": name,
@@ -422,7 +423,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         }
         records.append(record)
         compiled = f" (+ compile {clock.seconds:.1f} s)" if clock.seconds > 0.05 else ""
-        plot_compiled = f" incl. compile {plot_clock.seconds:.1f} s" if plot_clock.seconds > 0.05 else ""
+        plot_compiled = (
+            f" incl. compile {plot_clock.seconds:.1f} s" if plot_clock.seconds > 0.05 else ""
+        )
         _progress(
             f"[{index}/{len(names)}] {name}: {args.grasps} grasps in {run:.2f} s{compiled}, "
             f"best q {record['best_q']:.3f}, plot {plot_s:.1f} s{plot_compiled}"

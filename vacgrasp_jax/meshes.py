@@ -340,13 +340,39 @@ def _find_mesh_files(folder: Path) -> dict[str, Path]:
     return files
 
 
+# Faces are stored in the leaf order of a median-split tree over their centres, so consecutive
+# blocks of this many faces are spatially compact clusters: culling tests clusters, then faces.
+CLUSTER_SIZE = 16
+
+
+def _cluster_order(points: np.ndarray, size: int = CLUSTER_SIZE) -> np.ndarray:
+    """Indices that group (n, 3) points into compact blocks of `size` (recursive median splits)."""
+    leaves = []
+
+    def split(idx):
+        if len(idx) <= size:
+            leaves.append(idx)
+            return
+        pts = points[idx]
+        axis = int(np.argmax(pts.max(axis=0) - pts.min(axis=0)))
+        idx = idx[np.argsort(pts[:, axis], kind="stable")]
+        left = size * ((len(idx) // size + 1) // 2)  # keep every leaf but the last one full
+        split(idx[:left])
+        split(idx[left:])
+
+    split(np.arange(len(points)))
+    return np.concatenate(leaves)
+
+
 def _pack(triangles: np.ndarray) -> Mesh:
-    """(n, 3, 3) triangles [m] -> padded float32 `Mesh` with bounding spheres."""
+    """(n, 3, 3) triangles [m] -> padded float32 `Mesh` with bounding spheres and clusters."""
     n = len(triangles)
     n_bucket = bucket_size(n)
     # Spheres are computed from the float32 vertices the kernels will see, so they contain them.
     tri32 = triangles.astype(np.float32)
     centers, radii = _bounding_spheres(tri32.astype(np.float64))
+    order = _cluster_order(centers.astype(np.float64))
+    tri32, centers, radii = tri32[order], centers[order], radii[order]
 
     padded = np.zeros((n_bucket, 3, 3), np.float32)
     padded[:n] = tri32
@@ -356,11 +382,23 @@ def _pack(triangles: np.ndarray) -> Mesh:
     padded_centers[:n] = centers
     padded_radii = np.full(n_bucket, -1.0, np.float32)
     padded_radii[:n] = radii
+
+    # Cluster spheres enclose their members' spheres; all-padding clusters get radius -1.
+    c = padded_centers.reshape(-1, CLUSTER_SIZE, 3).astype(np.float64)
+    r = padded_radii.reshape(-1, CLUSTER_SIZE).astype(np.float64)
+    member = valid.reshape(-1, CLUSTER_SIZE)
+    count = np.maximum(member.sum(axis=1, keepdims=True), 1)
+    cluster_centers = (np.where(member[..., None], c, 0.0).sum(axis=1) / count).astype(np.float32)
+    reach = np.linalg.norm(c - cluster_centers[:, None].astype(np.float64), axis=2) + r
+    cluster_radii = np.where(member.any(axis=1), np.where(member, reach, 0.0).max(axis=1), -1.0)
+    cluster_radii = np.nextafter(cluster_radii.astype(np.float32), np.float32(np.inf))
     return Mesh(
         triangles=jnp.asarray(padded),
         valid=jnp.asarray(valid),
         centers=jnp.asarray(padded_centers),
         radii=jnp.asarray(padded_radii),
+        cluster_centers=jnp.asarray(cluster_centers),
+        cluster_radii=jnp.asarray(cluster_radii),
     )
 
 

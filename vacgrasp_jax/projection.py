@@ -2,12 +2,14 @@
 
 For one grasp, in the gripper frame (GCS: origin at the contact point, +z the approach):
 
-1. Culling. Triangles whose bounding sphere meets the pad's cylinder (radius r_G, z in [−H, H]) are
-   kept, up to `Settings.max_candidates`; per spoke, those whose bounding circle meets the spoke's
-   segment are kept, up to `Settings.max_spoke_candidates`. The cost per grasp is then set by these
-   counts, not by the mesh size. Dropping a candidate sets `overflow`.
+1. Culling. Faces come in spatially compact clusters of 16 (see `meshes`). Clusters whose bounding
+   sphere meets the pad's cylinder (radius r_G, z in [−H, H]) are kept, up to
+   `Settings.max_clusters`; per spoke, their faces whose bounding circle meets the spoke's segment
+   are kept, up to `Settings.max_spoke_candidates`, and only those are ray cast. The cost per grasp
+   is set by these counts, not by the mesh size. Dropping a cluster sets `overflow`.
 2. Surface profile. Rays along +z from z = −H, every `profile_step` along each spoke, give the height
-   profile h(r) of the first surface hit (only hits with z ≤ H count).
+   profile h(r) of the first surface hit (only hits with z ≤ H count). Meshes are taken as closed
+   and wound outwards (as `meshes` checks), so only faces turned towards the rays are cast against.
 3. The band (2) is anchored at the pad centre: the gripper moves along the approach until the pad
    centre touches the surface at height h₀ (h₀ = 0 when the contact point lies on the surface), and a
    pad point reaches the surface only where |h − h₀| ≤ H. Contact along a spoke ends, for the rest
@@ -43,25 +45,37 @@ def _first_indices(mask: jax.Array, size: int) -> tuple[jax.Array, jax.Array, ja
 def cull_candidates(
     mesh: Mesh, center: jax.Array, frame: jax.Array, gripper: Gripper, settings: Settings
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Candidate triangles in GCS: (max_candidates, 3, 3), their validity, and an overflow flag."""
-    local = (mesh.centers - center) @ frame.T
-    reach = gripper.pad_radius + mesh.radii
+    """Faces of the clusters near the pad, in GCS.
+
+    Returns the faces of the kept clusters (n, 3, 3) and their validity (n,), n = 16 `max_clusters`,
+    and whether clusters were dropped.
+    """
+    local = (mesh.cluster_centers - center) @ frame.T
+    radii = mesh.cluster_radii
+    reach = gripper.pad_radius + radii
     near = (
-        mesh.valid
+        (radii >= 0)
         & (jnp.sum(local[:, :2] ** 2, axis=1) <= reach**2)
-        & (local[:, 2] - mesh.radii <= gripper.band_height)
-        & (local[:, 2] + mesh.radii >= -gripper.band_height)
+        & (local[:, 2] - radii <= gripper.band_height)
+        & (local[:, 2] + radii >= -gripper.band_height)
     )
-    size = min(settings.max_candidates, mesh.n_faces)
-    idx, ok, overflow = _first_indices(near, size)
-    triangles = (mesh.triangles[idx] - center) @ frame.T
-    return triangles, ok, overflow
+    n_clusters = mesh.cluster_centers.shape[0]
+    idx, ok, overflow = _first_indices(near, min(settings.max_clusters, n_clusters))
+    size = mesh.n_faces // n_clusters
+    triangles = mesh.triangles.reshape(n_clusters, size, 3, 3)[idx]
+    triangles = (triangles - center) @ frame.T
+    valid = mesh.valid.reshape(n_clusters, size)[idx] & ok[:, None]
+    return triangles.reshape(-1, 3, 3), valid.reshape(-1), overflow
 
 
 def surface_profiles(
     triangles: jax.Array, valid: jax.Array, gripper: Gripper, settings: Settings
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Heights (n_spokes, n_profile) of the first hits along each spoke, hit flags, overflow."""
+    """Heights (n_spokes, n_profile) of the first hits along each spoke, hit flags, overflow.
+
+    Args:
+      triangles: (n, 3, 3) candidate faces in GCS [m]; valid: (n,) bool.
+    """
     layout = pad_layout(gripper)
     directions = jnp.asarray(
         np.stack([np.cos(layout.spoke_angles), np.sin(layout.spoke_angles)], 1)
@@ -72,11 +86,16 @@ def surface_profiles(
     radius = jnp.sqrt(jnp.max(jnp.sum((xy - centroid[:, None]) ** 2, axis=-1), axis=1))
     size = min(settings.max_spoke_candidates, triangles.shape[0])
     h = gripper.band_height
+    # A ray from outside a closed, outward-wound mesh enters it through a face turned towards the
+    # ray (clockwise seen from +z); faces turned away or seen edge-on cannot be its first hit.
+    e1, e2 = xy[:, 1] - xy[:, 0], xy[:, 2] - xy[:, 0]
+    facing = (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) < -1e-3 * radius**2
+    usable = valid & facing
 
     def one_spoke(direction):
         t = jnp.clip(centroid @ direction, 0.0, gripper.pad_radius)
         gap = jnp.sum((centroid - t[:, None] * direction) ** 2, axis=1)
-        near = valid & (gap <= (radius + 1e-6) ** 2)
+        near = usable & (gap <= (radius + 1e-6) ** 2)
         idx, ok, overflow = _first_indices(near, size)
         points = radii[:, None] * direction
         height, hit = vertical_ray_heights(points, triangles[idx], ok, -h, h)
@@ -134,8 +153,8 @@ def project_pad(
 ) -> PadContact:
     """Track the pad's deformation for one grasp (center (3,), approach (3,) in WCS)."""
     layout = pad_layout(gripper)
-    center = jnp.asarray(center, jnp.float32)
-    frame = frame_from_approach(jnp.asarray(approach, jnp.float32), roll)
+    center = jnp.asarray(center, float)
+    frame = frame_from_approach(jnp.asarray(approach, float), roll)
     triangles, valid, overflow_mesh = cull_candidates(mesh, center, frame, gripper, settings)
     heights, hits, overflow_spoke = surface_profiles(triangles, valid, gripper, settings)
     radius, height, contact = walk_spokes(heights, hits, gripper)
@@ -154,7 +173,7 @@ def project_pad(
     return PadContact(
         vertices=vertices,
         vertex_contact=vertex_contact,
-        arc_length=jnp.asarray(layout.arc_length, jnp.float32),
+        arc_length=jnp.asarray(layout.arc_length, center.dtype),
         triangle_contact=jnp.all(vertex_contact[tri], axis=1),
         in_vacuum=jnp.asarray(layout.in_vacuum),
         frame=frame,

@@ -69,15 +69,20 @@ def _batch_jit(mesh, centers, approaches, rolls, gripper, settings) -> GraspResu
     )
 
 
-def _bucket(n: int) -> int:
-    """Batch sizes are padded to powers of two so that varying batches share compiles."""
-    return 1 << max(n - 1, 0).bit_length()
+def _bucket(n: int, chunk: int) -> int:
+    """Batches are padded to a multiple of `chunk`, and past 8 chunks to 1/8 of a power of two, so
+    that varying batch sizes share compiles while padding stays below 1/8 of the work."""
+    size = -(-n // chunk) * chunk
+    if size > 8 * chunk:
+        step = (1 << (size - 1).bit_length()) // 8
+        size = -(-size // step) * step
+    return size
 
 
 def _as_batch(center, approach, roll):
-    center = jnp.asarray(center, jnp.float32)
-    approach = jnp.asarray(approach, jnp.float32)
-    roll = jnp.asarray(roll, jnp.float32)
+    center = jnp.asarray(center, float)
+    approach = jnp.asarray(approach, float)
+    roll = jnp.asarray(roll, float)
     if (
         center.shape[-1:] != (3,)
         or approach.shape[-1:] != (3,)
@@ -126,7 +131,7 @@ def grasp_quality(
     if not batched:
         return _single_jit(mesh, center, approach, roll, gripper, settings)
     n = center.shape[0]
-    size = max(_bucket(n), settings.batch_size) if n > settings.batch_size else n
+    size = _bucket(n, settings.batch_size) if n > settings.batch_size else n
     pad = ((0, size - n), (0, 0))
     centers = jnp.pad(center, pad, mode="edge")
     approaches = jnp.pad(approach, pad, mode="edge")
@@ -147,9 +152,9 @@ def grasp_details(
     """All intermediate stages of one grasp: pad in contact, triangles, G, W, and the result."""
     return _details_jit(
         mesh,
-        jnp.asarray(center, jnp.float32),
-        jnp.asarray(approach, jnp.float32),
-        jnp.asarray(roll, jnp.float32),
+        jnp.asarray(center, float),
+        jnp.asarray(approach, float),
+        jnp.asarray(roll, float),
         gripper,
         settings,
     )

@@ -75,14 +75,14 @@ class Settings:
 
     Attributes:
       qp_iterations: ADMM iterations of the weight QP (the paper solves "within 100 iterations").
-      max_candidates: triangles kept per grasp after culling to the pad's cylinder.
-      max_spoke_candidates: triangles kept per spoke after culling to the spoke's strip.
+      max_clusters: face clusters (16 faces each) kept per grasp after culling to the pad's cylinder.
+      max_spoke_candidates: faces of those kept per spoke after culling to the spoke's strip.
       batch_size: grasps evaluated together inside `lax.map` for batched calls.
     """
 
     qp_iterations: int = struct.field(pytree_node=False, default=150)
-    max_candidates: int = struct.field(pytree_node=False, default=2048)
-    max_spoke_candidates: int = struct.field(pytree_node=False, default=96)
+    max_clusters: int = struct.field(pytree_node=False, default=512)
+    max_spoke_candidates: int = struct.field(pytree_node=False, default=256)
     batch_size: int = struct.field(pytree_node=False, default=32)
 
 
@@ -95,12 +95,17 @@ class Mesh:
       valid: (n_faces,) bool, False for padding.
       centers: (n_faces, 3) centre of each face's bounding sphere [m].
       radii: (n_faces,) bounding-sphere radius [m]; negative for padding so culling drops it.
+      cluster_centers: (n_faces // 16, 3) sphere centres of blocks of 16 consecutive faces
+        (faces are stored in Morton order, so blocks are spatially compact) [m].
+      cluster_radii: (n_faces // 16,) their radii [m], negative for all-padding blocks.
     """
 
     triangles: jax.Array
     valid: jax.Array
     centers: jax.Array
     radii: jax.Array
+    cluster_centers: jax.Array
+    cluster_radii: jax.Array
 
     @property
     def n_faces(self) -> int:

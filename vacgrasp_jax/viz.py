@@ -34,12 +34,13 @@ VIEW_MARGIN = 1.4
 def crop_mesh(mesh: Mesh, center: np.ndarray, gripper: Gripper = Gripper()) -> Mesh:
     """The faces of `mesh` that the pad can reach from `center`, as a new (smaller) `Mesh`.
 
-    Projection culls to triangles whose bounding sphere meets the pad's cylinder (radius r_G, height
-    ±H about the contact point, in GCS). Every such sphere centre lies within
-    √((r_G + ρ)² + (H + ρ)²) of the contact point whatever the approach, so keeping those faces (in
-    their original order) gives the same candidates, and the same contact, as the full mesh whenever
-    the full mesh does not overflow `Settings.max_candidates`. A smaller mesh falls into a smaller
-    size bucket, so figures of different objects share one compile of `grasp_details`.
+    Projection only ray casts faces that meet the pad's cylinder (radius r_G, height ±H about the
+    contact point, in GCS). Each such face's bounding sphere centre lies within
+    √((r_G + ρ)² + (H + ρ)²) of the contact point whatever the approach, so the crop keeps every face
+    the pad can touch and gives the same contact as the full mesh, unless culling overflows its
+    fixed candidate budget on the full mesh (the crop then has fewer candidates to drop). A smaller
+    mesh falls into a smaller size bucket, so figures of different objects share few compiles of
+    `grasp_details`.
 
     Args:
       mesh: the object [m].
