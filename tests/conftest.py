@@ -19,5 +19,7 @@ def shared_meshes_dir() -> Path:
 def ycb_fixture_dir() -> Path:
     path = shared_meshes_dir() / "ycb-fixture"
     if not path.is_dir():
-        pytest.skip(f"YCB fixture meshes not found at {path} (set VACGRASP_MESHES to the meshes folder)")
+        pytest.skip(
+            f"YCB fixture meshes not found at {path} (set VACGRASP_MESHES to the meshes folder)"
+        )
     return path

@@ -15,12 +15,12 @@ optimal value: on feasible grasps that is eq. (11), exp(−‖s(GW − Λ)‖); 
 smoothly with the violation (q → 0 as the contact slips), so q is continuous across the friction
 cone's edge and differentiable everywhere.
 
-Solver. ADMM in the form of OSQP (Stellato et al. 2020) with a fixed iteration budget. The linear
-system (P + σI + Aᵀ R A) has the form diag + U C Uᵀ with U = [Ĝᵀ, 1] of rank 5 (P = ĜᵀĜ has rank
-≤ 4), so each iteration costs O(n) through the Woodbury identity; nothing n × n is ever built.
-Wrench rows are scaled to unit norm (float32 ADMM needs it), the cost is scaled to unit curvature,
-and the step size ρ is fixed (measured against Clarabel: adapting it as OSQP does made the fixed
-budget converge worse here).
+Solver. A primal–dual interior-point method (Mehrotra predictor–corrector) with a fixed budget
+of iterations (16 by default; each converges the gap by roughly an order of magnitude). The Newton
+system is diag + Ĝᵀ E Ĝ plus one equality: Ĝ has 4 rows (P = ĜᵀĜ has rank ≤ 4), so each solve
+costs O(n) through the Woodbury identity with a 4 × 4 inner matrix; nothing n × n is ever built.
+Rows are scaled so the torque is a force (T_z / r_G) and the cost to unit curvature. (An OSQP-style
+ADMM with 150 iterations was tried first: in float32 it stalled 1e-4–3e-3 away from active limits.)
 
 Derivatives. The solver runs under `stop_gradient`; the optimal value is then re-evaluated as the
 Lagrangian at the solver's (W*, λ*), whose gradient with respect to Ĝ and p is the exact derivative
@@ -40,8 +40,8 @@ from vacgrasp_jax.types import Gripper
 IDEAL_WRENCH = (0.0, 0.0, 1.0, 0.0)  # Λ̂ = Λ / A^G with max(p) = 1 (10)
 # A limit counts as met with equality within this fraction of p (the solver is iterative).
 ACTIVE_TOL = 1e-4
-# ADMM step size on the scaled problem, chosen by comparison with Clarabel on YCB grasps.
-RHO = 3.0
+# The interior-point iterations stop once the mean complementarity gap has fallen this far.
+GAP_FLOOR = 3e-6
 
 
 @struct.dataclass
@@ -101,106 +101,140 @@ def solve_weights(
     contact: jax.Array,
     pressure: jax.Array,
     gripper: Gripper,
-    iterations: int = 150,
+    iterations: int = 12,
 ) -> QPSolution:
-    """Solve the elastic weight QP for one grasp (see module doc). No gradient flows through it."""
+    """Solve the elastic weight QP of one grasp (see module doc). No gradient flows through it.
+
+    Variables x = (w ∈ Rⁿ, t ∈ R⁴), t the violations of the wrench limits; inequalities
+    w − (1 − σ_W) ≥ 0, (1 + σ_W) − w ≥ 0, u + t − y ≥ 0, y − l + t ≥ 0, t ≥ 0 with y = Ĝ w; the
+    equality Σ_contact w = n. Triangles out of contact keep their box but appear nowhere else, so
+    they sit at w = 1.
+    """
     matrix, pressure = jax.lax.stop_gradient((matrix, pressure))
-    n = matrix.shape[1]
+    # Torque row in force units (T_z / r_G) so that rows and penalties share one scale; the
+    # objective keeps the paper's T_z² through the weight r_G².
+    row_scale = violation_weights(gripper).astype(matrix.dtype)
+    weight = 1.0 / row_scale**2
+    g = matrix * row_scale[:, None]
+    n = g.shape[1]
+    m = contact.astype(g.dtype)
     sigma_w = gripper.weight_spread
-    penalty = gripper.infeasible_penalty * violation_weights(gripper)
     lower, upper = wrench_limits(pressure, gripper)
-    target = jnp.asarray(IDEAL_WRENCH)
-
-    # Scaling: wrench rows to unit norm, cost to unit curvature.
-    row_norm = jnp.sqrt(jnp.sum(matrix**2, axis=1))
-    d = jnp.where(row_norm > 1e-12, 1.0 / jnp.maximum(row_norm, 1e-12), 1.0)
-    curvature = jnp.sum(row_norm**2)
+    lower, upper = lower * row_scale, upper * row_scale
+    target = jnp.asarray(IDEAL_WRENCH, g.dtype)
+    # Cost scaled to unit curvature (Ĝ is O(1/n)); the penalty scales with it.
+    curvature = jnp.sum(weight[:, None] * g * g)
     cost = jnp.where(curvature > 1e-12, 1.0 / jnp.maximum(curvature, 1e-12), 1.0)
-    scaled = matrix * d[:, None]  # (4, n) D Ĝ
-    w_lower, w_upper = d * lower, d * upper
-    w_penalty = cost * penalty / d  # penalty per unit of scaled row
-    lin = -cost * (matrix.T @ target)  # q
-    box_lo = jnp.where(contact, 1.0 - sigma_w, 1.0)
-    box_hi = jnp.where(contact, 1.0 + sigma_w, 1.0)
+    penalty = cost * gripper.infeasible_penalty * jnp.ones(4, g.dtype)
+    n_ineq = 2 * n + 12
 
-    sigma = 1e-6
-    rho_eq_factor = 1e3
-    alpha = 1.6
-    # Uᵀ (5, n): unit-norm rows (the scaled wrench rows and 1/√n), so that the 5 × 5 Woodbury
-    # matrix stays well conditioned in float32 even where a row is nearly parallel to 1.
-    root_n = math.sqrt(n)
-    gram = jnp.concatenate([scaled, jnp.full((1, n), 1.0 / root_n)], axis=0)
+    def slacks(w, t):
+        y = g @ w
+        return (w - (1 - sigma_w), (1 + sigma_w) - w, upper + t - y, y - lower + t, t)
 
-    def factor(rho):
-        rho_box = jnp.where(contact, rho, rho * rho_eq_factor)
-        diag = sigma + rho_box  # (n,)
-        c = jnp.concatenate([cost / d**2 + rho, jnp.array([rho * rho_eq_factor])])
-        inner = jnp.diag(1.0 / c) + (gram / diag) @ gram.T  # C⁻¹ + Uᵀ D⁻¹ U
-        return rho_box, diag, jnp.linalg.inv(inner)
+    def dual_residual(w, nu, z):
+        z1, z2, z3, z4, z5 = z
+        r_w = cost * (g.T @ (weight * (g @ w - target))) - m * nu - (z1 - z2) - g.T @ (z4 - z3)
+        return r_w, penalty - (z3 + z4 + z5)
 
-    def solve(rhs, diag, inner_inv):
-        t = rhs / diag
-        return t - (gram.T @ (inner_inv @ (gram @ t))) / diag
-
-    def step(carry, _):
-        x, z_box, z_sum, z_w, y_box, y_sum, y_w, rho, rho_box, diag, inner_inv = carry
-        rho_sum = rho * rho_eq_factor
-        rhs = (
-            sigma * x
-            - lin
-            + (rho_box * z_box - y_box)
-            + (rho_sum * z_sum - y_sum) / root_n
-            + scaled.T @ (rho * z_w - y_w)
+    def newton_system(s, z):
+        """Factor the Newton system at (s, z); returns a solver for complementarity targets."""
+        sig = [zi / si for zi, si in zip(z, s)]
+        d_w = sig[0] + sig[1]
+        h_tt = sig[2] + sig[3] + sig[4]
+        h_wt = sig[3] - sig[2]  # H_wt = Ĝᵀ diag(h_wt)
+        # Eliminating t leaves diag(d_w) + Ĝᵀ E Ĝ; E without cancellation.
+        e = cost * weight + (4.0 * sig[2] * sig[3] + (sig[2] + sig[3]) * sig[4]) / h_tt
+        # Woodbury on the rank-4 term; the 4 × 4 is Jacobi-equilibrated (its diagonal spans decades).
+        inner = jnp.diag(1.0 / e) + (g / d_w) @ g.T
+        scale = 1.0 / jnp.sqrt(jnp.diag(inner))
+        inner_inv = (
+            scale[:, None]
+            * jnp.linalg.inv(scale[:, None] * inner * scale[None, :])
+            * scale[None, :]
         )
-        xt = solve(rhs, diag, inner_inv)
-        x_new = alpha * xt + (1 - alpha) * x
-        v_box = alpha * xt + (1 - alpha) * z_box
-        v_sum = alpha * jnp.sum(xt) / root_n + (1 - alpha) * z_sum
-        v_w = alpha * (scaled @ xt) + (1 - alpha) * z_w
-        z_box_new = jnp.clip(v_box + y_box / rho_box, box_lo, box_hi)
-        z_sum_new = jnp.asarray(root_n, x.dtype)
-        u = v_w + y_w / rho
-        excess = u - jnp.clip(u, w_lower, w_upper)
-        z_w_new = u - jnp.clip(excess, -w_penalty / rho, w_penalty / rho)
-        y_box = y_box + rho_box * (v_box - z_box_new)
-        y_sum = y_sum + rho_sum * (v_sum - z_sum_new)
-        y_w = y_w + rho * (v_w - z_w_new)
-        return (
-            x_new,
-            z_box_new,
-            z_sum_new,
-            z_w_new,
-            y_box,
-            y_sum,
-            y_w,
-            rho,
-            rho_box,
-            diag,
-            inner_inv,
-        ), None
 
-    rho = jnp.asarray(RHO, matrix.dtype)
-    x0 = jnp.ones(n)
-    carry = (
-        x0,
-        x0,
-        jnp.asarray(root_n, matrix.dtype),
-        scaled @ x0,
-        jnp.zeros(n),
-        jnp.zeros(()),
-        jnp.zeros(4),
-        rho,
-        *factor(rho),
+        def solve(v):
+            v = v / d_w
+            return v - (g.T @ (inner_inv @ (g @ v))) / d_w
+
+        c = solve(m)
+        denom = m @ c  # 0 without contact: then Σ w = n constrains nothing
+
+        def step(r_w, r_t, r_eq, r_c):
+            """Newton step towards s∘z = s∘z + r_c (the slacks stay exact: s = C x − d)."""
+            q = [rci / si for rci, si in zip(r_c, s)]
+            rhs_t = -r_t + (q[2] + q[3] + q[4])
+            rhs_w = -r_w + (q[0] - q[1]) + g.T @ (q[3] - q[2] - h_wt * rhs_t / h_tt)
+            a = solve(rhs_w)
+            d_nu = jnp.where(denom > 0, (-r_eq - m @ a) / jnp.where(denom > 0, denom, 1.0), 0.0)
+            d_w_ = a + c * d_nu
+            dy = g @ d_w_
+            d_t = (rhs_t - h_wt * dy) / h_tt
+            ds = (d_w_, -d_w_, d_t - dy, dy + d_t, d_t)
+            dz = tuple((rci - zi * dsi) / si for rci, zi, dsi, si in zip(r_c, z, ds, s))
+            return d_w_, d_t, d_nu, ds, dz
+
+        return step
+
+    def step_length(s, ds, z, dz):
+        def limit(v, dv):
+            return jnp.min(jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf))
+
+        return jnp.minimum(1.0, jnp.min(jnp.stack([limit(v, dv) for v, dv in zip(s + z, ds + dz)])))
+
+    def mean_gap(s, z):
+        return sum(jnp.sum(si * zi) for si, zi in zip(s, z)) / n_ineq
+
+    w = jnp.ones(n, g.dtype)
+    y = g @ w
+    t = (
+        jnp.maximum(jnp.maximum(lower - y, y - upper), 0.0)
+        + 0.1 * jnp.maximum(pressure, 1e-3)
+        + 1e-3
     )
-    carry, _ = jax.lax.scan(step, carry, None, length=iterations)
+    s = slacks(w, t)
+    z = (jnp.ones(n, g.dtype), jnp.ones(n, g.dtype), penalty / 3, penalty / 3, penalty / 3)
+    nu = jnp.zeros((), g.dtype)
+    gap0 = mean_gap(s, z)
 
-    x, y_w = carry[0], carry[6]
-    weights = jnp.clip(x, box_lo, box_hi)
-    multipliers = d * y_w / cost
+    def iteration(carry, _):
+        """Mehrotra predictor–corrector."""
+        w, t, nu, s, z = carry
+        r_w, r_t = dual_residual(w, nu, z)
+        r_eq = m @ w - jnp.sum(m)
+        gap = mean_gap(s, z)
+        newton = newton_system(s, z)
+        r_c = tuple(-si * zi for si, zi in zip(s, z))
+        _, _, _, ds, dz = newton(r_w, r_t, r_eq, r_c)
+        alpha = step_length(s, ds, z, dz)
+        gap_affine = mean_gap(
+            tuple(si + alpha * d for si, d in zip(s, ds)),
+            tuple(zi + alpha * d for zi, d in zip(z, dz)),
+        )
+        centering = jnp.clip(gap_affine / jnp.maximum(gap, 1e-30), 0.0, 1.0) ** 3
+        r_c = tuple(
+            -si * zi - dsi * dzi + centering * gap for si, zi, dsi, dzi in zip(s, z, ds, dz)
+        )
+        d_w, d_t, d_nu, ds, dz = newton(r_w, r_t, r_eq, r_c)
+        alpha = 0.99 * step_length(s, ds, z, dz)
+        # Converged, or round-off has broken the step: stay (a fixed budget must not decay).
+        direction = (d_w, d_t, d_nu, ds, dz)
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(direction)]))
+        alpha = jnp.where((gap > GAP_FLOOR * gap0) & finite & jnp.isfinite(alpha), alpha, 0.0)
+        d_w, d_t, d_nu, ds, dz = jax.tree.map(lambda x: jnp.where(finite, x, 0.0), direction)
+        w, t, nu = w + alpha * d_w, t + alpha * d_t, nu + alpha * d_nu
+        s = tuple(si + alpha * d for si, d in zip(s, ds))
+        z = tuple(zi + alpha * d for zi, d in zip(z, dz))
+        return (w, t, nu, s, z), None
+
+    (w, t, nu, s, z), _ = jax.lax.scan(iteration, (w, t, nu, s, z), None, length=iterations)
+    weights = jnp.where(contact, w, 1.0)
+    multipliers = row_scale * (z[2] - z[3]) / cost
     wrench = matrix @ weights
-    lower_gap = jnp.maximum(lower - wrench, 0.0)
-    upper_gap = jnp.maximum(wrench - upper, 0.0)
-    violation = jnp.max(violation_weights(gripper) * (lower_gap + upper_gap))
+    lower, upper = wrench_limits(pressure, gripper)
+    gap = jnp.maximum(lower - wrench, 0.0) + jnp.maximum(wrench - upper, 0.0)
+    violation = jnp.max(violation_weights(gripper) * gap)
     value = elastic_value(weights, multipliers, matrix, pressure, gripper)
     return QPSolution(weights, multipliers, wrench, value, violation)
 

@@ -74,13 +74,13 @@ class Settings:
     """Numerical settings of the JAX kernels (not physics).
 
     Attributes:
-      qp_iterations: ADMM iterations of the weight QP (the paper solves "within 100 iterations").
+      qp_iterations: interior-point iterations of the weight QP (the paper allows 100 of its solver).
       max_clusters: face clusters (16 faces each) kept per grasp after culling to the pad's cylinder.
       max_spoke_candidates: faces of those kept per spoke after culling to the spoke's strip.
       batch_size: grasps evaluated together inside `lax.map` for batched calls.
     """
 
-    qp_iterations: int = struct.field(pytree_node=False, default=150)
+    qp_iterations: int = struct.field(pytree_node=False, default=16)
     max_clusters: int = struct.field(pytree_node=False, default=512)
     max_spoke_candidates: int = struct.field(pytree_node=False, default=256)
     batch_size: int = struct.field(pytree_node=False, default=32)
