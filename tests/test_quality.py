@@ -17,6 +17,7 @@ import pytest
 import trimesh
 
 from vacgrasp_jax.meshes import MeshWarning, mesh_from_arrays
+from vacgrasp_jax.objects import default_objects
 from vacgrasp_jax.pad import pad_layout
 from vacgrasp_jax.quality import grasp_details, grasp_quality
 from vacgrasp_jax.types import Gripper, Settings
@@ -495,3 +496,17 @@ def test_gradient_matches_finite_differences_on_a_sphere(spheres, x64):
     assert np.linalg.norm(fd) > 1.0
     error = np.linalg.norm(np.asarray(grad) - fd) / np.linalg.norm(fd)
     assert error <= 0.10, f"grad {np.asarray(grad)} vs finite differences {fd}"
+
+
+@pytest.mark.parametrize(
+    ("center", "approach", "message"),
+    [
+        ([0.0, 0.0, 0.1], [0.0, 0.0, 0.0], "non-zero"),
+        ([0.0, float("nan"), 0.1], [0.0, 0.0, -1.0], "finite"),
+        ([0.0, 0.0, 0.1], [0.0, float("inf"), -1.0], "finite"),
+    ],
+)
+def test_bad_pose_values_raise(center, approach, message):
+    mesh = default_objects()["cube"]
+    with pytest.raises(ValueError, match=message):
+        grasp_quality(mesh, jnp.asarray(center), jnp.asarray(approach))

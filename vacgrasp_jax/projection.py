@@ -36,10 +36,15 @@ from vacgrasp_jax.types import Gripper, Mesh, PadContact, Settings
 
 
 def _first_indices(mask: jax.Array, size: int) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Indices of the first `size` True entries, their validity, and whether any were dropped."""
-    (idx,) = jnp.nonzero(mask, size=size, fill_value=0)
-    count = jnp.sum(mask)
-    return idx, jnp.arange(size) < count, count > size
+    """Indices of the first `size` True entries, their validity, and whether any were dropped.
+
+    A binary search in the running count: on CPU ~2.5× faster than `jnp.nonzero(size=…)`, which
+    scatters.
+    """
+    running = jnp.cumsum(mask.astype(jnp.int32))
+    idx = jnp.searchsorted(running, jnp.arange(1, size + 1, dtype=jnp.int32), side="left")
+    count = running[-1]
+    return jnp.minimum(idx, mask.shape[0] - 1), jnp.arange(size) < count, count > size
 
 
 def cull_candidates(

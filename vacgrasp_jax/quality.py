@@ -6,6 +6,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from vacgrasp_jax.projection import project_pad
@@ -79,6 +80,17 @@ def _bucket(n: int, chunk: int) -> int:
     return size
 
 
+def _check_values(center, approach, roll) -> None:
+    """Reject non-finite poses and zero approaches where the values are known (not under tracing)."""
+    if any(isinstance(x, jax.core.Tracer) for x in (center, approach, roll)):
+        return
+    for name, x in (("center", center), ("approach", approach), ("roll", roll)):
+        if not np.all(np.isfinite(np.asarray(x))):
+            raise ValueError(f"{name} must be finite")
+    if np.any(np.linalg.norm(np.asarray(approach), axis=-1) < 1e-12):
+        raise ValueError("approach must be a non-zero vector")
+
+
 def _as_batch(center, approach, roll):
     center = jnp.asarray(center, float)
     approach = jnp.asarray(approach, float)
@@ -92,6 +104,7 @@ def _as_batch(center, approach, roll):
         raise ValueError(
             f"center and approach must be (3,) or (B, 3); got {center.shape} and {approach.shape}"
         )
+    _check_values(center, approach, roll)
     batched = center.ndim == 2 or approach.ndim == 2 or roll.ndim == 1
     if not batched:
         return False, center, approach, roll
