@@ -346,7 +346,7 @@ def test_batched_equals_loop(eight_grasps):
     np.testing.assert_allclose(batched.q, loop.q, atol=1e-5)
 
 
-@pytest.mark.slow  # op-by-op evaluation of the 150 ADMM iterations takes ~25 s
+@pytest.mark.slow  # op-by-op evaluation of projection and QP takes ~30 s
 def test_jit_equals_no_jit(eight_grasps):
     mesh, centers, approaches = eight_grasps
     jitted = jax.device_get(

@@ -364,7 +364,7 @@ ANALYTIC = [
 
 
 def check_jax_solution(sol, y, value, contact, case):
-    """solve_weights (float32, fixed ADMM budget) against an exact (y, value)."""
+    """solve_weights (float32, fixed interior-point budget) against an exact (y, value)."""
     q_exact = math.exp(-math.sqrt(2 * value))
     q_jax = float(quality_from_value(sol.value))
     assert q_jax == pytest.approx(q_exact, abs=Q_TOL), f"{case}: q {q_jax} vs {q_exact}"
@@ -394,7 +394,7 @@ def test_tiny_qp_analytic(name, matrix, pressure, value, feasible):
 
 @pytest.mark.parametrize("n", [4, 7, 10])
 def test_tiny_qp_brute_force(n):
-    """Random pad-like QPs: JAX (float32 ADMM) and Clarabel against SLSQP in float64."""
+    """Random pad-like QPs: JAX (float32 interior point) and Clarabel against SLSQP in float64."""
     for seed in range(6):
         pressure = (1.0, 0.7, 0.35)[seed % 3]
         matrix, contact, pressure = tiny_problem(n, 100 * n + seed, pressure, n_off=seed % 2)
