@@ -35,16 +35,28 @@ from vacgrasp_jax.pad import pad_layout
 from vacgrasp_jax.types import Gripper, Mesh, PadContact, Settings
 
 
-def _first_indices(mask: jax.Array, size: int) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Indices of the first `size` True entries, their validity, and whether any were dropped.
+def _first_indices(
+    mask: jax.Array, size: int, block: int = 16
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Indices of the first `size` True entries of `mask` (n,), their validity, and whether any
+    were dropped.
 
-    A binary search in the running count: on CPU ~2.5× faster than `jnp.nonzero(size=…)`, which
-    scatters.
+    A binary search in running counts of blocks, then a count within the found block: no scatter
+    (`jnp.nonzero(size=…)` scatters) and no running count over all n entries, which on CPU were
+    the costly parts (3× and 2.5× slower here).
     """
-    running = jnp.cumsum(mask.astype(jnp.int32))
-    idx = jnp.searchsorted(running, jnp.arange(1, size + 1, dtype=jnp.int32), side="left")
-    count = running[-1]
-    return jnp.minimum(idx, mask.shape[0] - 1), jnp.arange(size) < count, count > size
+    n = mask.shape[0]
+    if n % block:
+        block = 1
+    blocks = mask.reshape(n // block, block).astype(jnp.int32)
+    counts = jnp.sum(blocks, axis=1)
+    running = jnp.cumsum(counts)
+    k = jnp.arange(1, size + 1, dtype=jnp.int32)
+    b = jnp.minimum(jnp.searchsorted(running, k, side="left"), n // block - 1)
+    rank = k - (running[b] - counts[b])  # the k-th True is the rank-th of its block
+    offset = jnp.sum(jnp.cumsum(blocks[b], axis=1) < rank[:, None], axis=1)
+    total = running[-1]
+    return jnp.minimum(b * block + offset, n - 1), jnp.arange(size) < total, total > size
 
 
 def cull_candidates(
@@ -97,16 +109,20 @@ def surface_profiles(
     facing = (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) < -1e-3 * radius**2
     usable = valid & facing
 
-    def one_spoke(direction):
-        t = jnp.clip(centroid @ direction, 0.0, gripper.pad_radius)
-        gap = jnp.sum((centroid - t[:, None] * direction) ** 2, axis=1)
-        near = usable & (gap <= (radius + 1e-6) ** 2)
-        idx, ok, overflow = _first_indices(near, size)
+    # Distance from each face's circle centre to each spoke's segment, for all spokes at once:
+    # written elementwise, as a (n_spokes, 2) × (2, n) product it was 4× slower on CPU.
+    cx, cy = centroid[:, 0], centroid[:, 1]
+    ux, uy = directions[:, :1], directions[:, 1:]
+    t = jnp.clip(cx * ux + cy * uy, 0.0, gripper.pad_radius)
+    near = usable & ((cx - t * ux) ** 2 + (cy - t * uy) ** 2 <= (radius + 1e-6) ** 2)
+
+    def one_spoke(direction, near_spoke):
+        idx, ok, overflow = _first_indices(near_spoke, size)
         points = radii[:, None] * direction
         height, hit = vertical_ray_heights(points, triangles[idx], ok, -h, h)
         return height, hit, overflow
 
-    heights, hits, overflow = jax.vmap(one_spoke)(directions)
+    heights, hits, overflow = jax.vmap(one_spoke)(directions, near)
     return heights, hits, jnp.any(overflow)
 
 
