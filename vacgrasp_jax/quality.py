@@ -29,15 +29,10 @@ class GraspDetails:
     result: GraspResult
 
 
-def _details(mesh, center, approach, roll, gripper, settings, solve=None) -> GraspDetails:
+def _details(mesh, center, approach, roll, gripper, settings) -> GraspDetails:
     pad = project_pad(mesh, center, approach, gripper, settings, roll)
     gm = grasp_matrix(pad, gripper)
-    if solve is None:
-        solution = solve_weights(
-            gm.matrix, gm.contact, gm.pressure, gripper, settings.qp_iterations
-        )
-    else:
-        solution = solve(gm)
+    solution = solve_weights(gm.matrix, gm.contact, gm.pressure, gripper, settings.qp_iterations)
     # Re-evaluated outside the solver so that gradients reach the pose (envelope theorem, see qp).
     value = elastic_value(solution.weights, solution.multipliers, gm.matrix, gm.pressure, gripper)
     result = GraspResult(
@@ -173,4 +168,4 @@ def grasp_details(
     )
 
 
-_details_jit = jax.jit(_details, static_argnames=("gripper", "settings", "solve"))
+_details_jit = jax.jit(_details, static_argnames=("gripper", "settings"))
