@@ -342,3 +342,13 @@ def test_load_folder_errors(tmp_path: Path):
         meshes.load_folder(tmp_path)
     with pytest.raises(ValueError, match="on_error"):
         meshes.load_folder(tmp_path, on_error="ignore")
+
+
+def test_inside_out_closed_mesh_is_turned_outwards():
+    """The projection casts only against faces turned towards the rays: winding must be outward."""
+    box = trimesh.creation.box((0.05, 0.05, 0.05))
+    for faces in (box.faces, box.faces[:, ::-1]):
+        mesh = meshes.mesh_from_arrays(box.vertices, faces)
+        tri = np.asarray(mesh.triangles, np.float64)[np.asarray(mesh.valid)]
+        signed = np.sum(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))) / 6
+        assert signed == pytest.approx(0.05**3, rel=1e-5)

@@ -275,6 +275,10 @@ def _validate(
             MeshWarning,
             stacklevel=3,
         )
+    elif check.volume < 0:
+        # Closed but wound inwards: the projection casts rays only against faces turned towards
+        # them, so an inside-out mesh would never be touched. Turn it the right way out.
+        faces = faces[:, ::-1]
     return vertices, faces
 
 

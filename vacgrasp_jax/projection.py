@@ -8,8 +8,9 @@ For one grasp, in the gripper frame (GCS: origin at the contact point, +z the ap
    are kept, up to `Settings.max_spoke_candidates`, and only those are ray cast. The cost per grasp
    is set by these counts, not by the mesh size. Dropping a cluster sets `overflow`.
 2. Surface profile. Rays along +z from z = −H, every `profile_step` along each spoke, give the height
-   profile h(r) of the first surface hit (only hits with z ≤ H count). Meshes are taken as closed
-   and wound outwards (as `meshes` checks), so only faces turned towards the rays are cast against.
+   profile h(r) of the first surface hit (only hits with z ≤ H count). Meshes are taken as wound
+   outwards (`meshes` turns closed inside-out meshes around), so only faces turned towards the
+   rays are cast against.
 3. The band (2) is anchored at the pad centre: the gripper moves along the approach until the pad
    centre touches the surface at height h₀ (h₀ = 0 when the contact point lies on the surface), and a
    pad point reaches the surface only where |h − h₀| ≤ H. Contact along a spoke ends, for the rest

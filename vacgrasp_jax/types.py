@@ -94,9 +94,9 @@ class Mesh:
       triangles: (n_faces, 3, 3) vertex positions of each face [m]; padded faces are all zeros.
       valid: (n_faces,) bool, False for padding.
       centers: (n_faces, 3) centre of each face's bounding sphere [m].
-      radii: (n_faces,) bounding-sphere radius [m]; negative for padding so culling drops it.
+      radii: (n_faces,) bounding-sphere radius [m]; negative for padding.
       cluster_centers: (n_faces // 16, 3) sphere centres of blocks of 16 consecutive faces
-        (faces are stored in Morton order, so blocks are spatially compact) [m].
+        (faces are stored in the leaf order of a median-split tree, so blocks are compact) [m].
       cluster_radii: (n_faces // 16,) their radii [m], negative for all-padding blocks.
     """
 
