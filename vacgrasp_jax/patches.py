@@ -1,0 +1,123 @@
+"""Depth patches: a point cloud binned into a 24 × 24 grid over the pad's footprint (paper IV-G).
+
+`patch_from_points` is the one function that turns points into the network's input, for dataset
+synthesis (rendered clouds, `camera.observe`) and for closed-loop grasping (real or simulated
+camera clouds) alike: the sim-to-real contract.
+
+For one grasp (contact point c, frame rows = GCS axes in WCS):
+
+  1. Points move into the gripper frame (GCS): origin c, +z the approach (into the object).
+  2. Points over the footprint, |x| ≤ r_G and |y| ≤ r_G, are binned into a `PATCH_SIZE` ×
+     `PATCH_SIZE` grid of square cells of side 2 r_G / `PATCH_SIZE`. The patch is indexed
+     `patch[channel, row, column]`: channels (x, y, z) in GCS [m]; row = y cell index and column =
+     x cell index, both counted from −r_G upwards, so cell (i, j) covers
+     x ∈ [−r_G + j s, −r_G + (j + 1) s), y ∈ [−r_G + i s, −r_G + (i + 1) s), s = 2 r_G / 24
+     (x = r_G or y = r_G falls into the last cell). Drawn with `imshow` the image's x axis is the
+     pad's x axis (the grasp's roll), its y axis points down the image.
+  3. Each cell holds the mean x, y and z of its points; z is the depth along the approach, the
+     channel the network reads.
+
+The band: pad points move along the approach at most H = `band_height` from the contact point
+(restriction (2); `projection` anchors the band at the pad centre's surface hit, which is c when c
+lies on the surface). Points deeper than that (z > H) cannot be touched and are ignored. Points in
+front of the band (z < −H: something between the gripper and the contact point) are kept with z
+clipped to −H, so an obstacle over the pad shows as the nearest value a patch can hold instead of
+vanishing. Non-finite points are ignored, whatever `valid` says.
+
+Fill value: a cell with no points reads z = H ("nothing within the pad's reach", the same as a
+surface at the far edge of the band) and x, y = the cell's centre, so the x and y channels always
+hold the grid and an empty patch is a fixed, documented array (`empty_patch`).
+
+Everything has static shapes and no Python loops over points (one segment-sum), so the function
+jits and vmaps over grasps; `patches_from_points` does the batched call.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vacgrasp_jax.types import Gripper
+
+__all__ = ["PATCH_SIZE", "cell_centers", "empty_patch", "patch_from_points", "patches_from_points"]
+
+PATCH_SIZE = 24
+
+
+def cell_centers(gripper: Gripper = Gripper()) -> np.ndarray:
+    """(PATCH_SIZE,) GCS coordinate of the cell centres along x (columns) and y (rows) [m]."""
+    step = 2.0 * gripper.pad_radius / PATCH_SIZE
+    return (-gripper.pad_radius + step * (np.arange(PATCH_SIZE) + 0.5)).astype(np.float32)
+
+
+def empty_patch(gripper: Gripper = Gripper()) -> np.ndarray:
+    """(3, PATCH_SIZE, PATCH_SIZE) patch with no points: x, y the cell centres, z = H."""
+    centers = cell_centers(gripper)
+    x = np.broadcast_to(centers[None, :], (PATCH_SIZE, PATCH_SIZE))
+    y = np.broadcast_to(centers[:, None], (PATCH_SIZE, PATCH_SIZE))
+    z = np.full((PATCH_SIZE, PATCH_SIZE), gripper.band_height, np.float32)
+    return np.stack([x, y, z]).astype(np.float32)
+
+
+def patch_from_points(
+    points: jax.Array,
+    valid: jax.Array,
+    center: jax.Array,
+    frame: jax.Array,
+    gripper: Gripper = Gripper(),
+) -> jax.Array:
+    """The (3, 24, 24) depth patch of one grasp (see the module doc for cells, band and fill).
+
+    Args:
+      points: (n_points, 3) point cloud in WCS [m] (e.g. `Observation.points`).
+      valid: (n_points,) bool, points to use.
+      center: (3,) contact point c, the GCS origin, in WCS [m].
+      frame: (3, 3) rows are the GCS x, y, z axes in WCS (`geometry.frame_from_approach`).
+      gripper: sets r_G (the footprint) and H (the band).
+    Returns:
+      (3, PATCH_SIZE, PATCH_SIZE) float32: mean GCS x, y, z [m] per cell, [channel, row=y, col=x].
+    """
+    r, h = gripper.pad_radius, gripper.band_height
+    n_cells = PATCH_SIZE * PATCH_SIZE
+    points = jnp.asarray(points, jnp.float32)
+    frame = jnp.asarray(frame, jnp.float32)
+    # GCS coordinates frame (p − c), written per coordinate: as an (n, 3) × (3, 3) product under
+    # vmap it was 4× slower on CPU.
+    d = [points[:, k] - center[k] for k in range(3)]
+    x, y, z = (d[0] * frame[i, 0] + d[1] * frame[i, 1] + d[2] * frame[i, 2] for i in range(3))
+    inside = valid & (jnp.abs(x) <= r) & (jnp.abs(y) <= r) & (z <= h)
+    scale = PATCH_SIZE / (2.0 * r)
+    col = jnp.clip(jnp.floor((x + r) * scale), 0, PATCH_SIZE - 1).astype(jnp.int32)
+    row = jnp.clip(jnp.floor((y + r) * scale), 0, PATCH_SIZE - 1).astype(jnp.int32)
+    cell = jnp.where(inside, row * PATCH_SIZE + col, n_cells)  # n_cells: the discard bin
+    values = jnp.stack([x, y, jnp.maximum(z, -h), jnp.ones_like(x)], axis=1)
+    sums = jax.ops.segment_sum(values, cell, num_segments=n_cells + 1)[:n_cells]
+    count = sums[:, 3:]
+    mean = sums[:, :3] / jnp.maximum(count, 1.0)
+    fill = jnp.asarray(empty_patch(gripper).reshape(3, n_cells).T)
+    patch = jnp.where(count > 0, mean, fill)
+    return patch.T.reshape(3, PATCH_SIZE, PATCH_SIZE)
+
+
+@functools.partial(jax.jit, static_argnames=("gripper",))
+def patches_from_points(
+    points: jax.Array,
+    valid: jax.Array,
+    centers: jax.Array,
+    frames: jax.Array,
+    gripper: Gripper = Gripper(),
+) -> jax.Array:
+    """Patches of many grasps on one cloud: `patch_from_points` vmapped over (centers, frames).
+
+    Args:
+      points: (n_points, 3) WCS [m]; valid: (n_points,) bool.
+      centers: (n_grasps, 3) contact points [m]; frames: (n_grasps, 3, 3) GCS axes (rows).
+    Returns:
+      (n_grasps, 3, PATCH_SIZE, PATCH_SIZE).
+    """
+    return jax.vmap(patch_from_points, in_axes=(None, None, 0, 0, None))(
+        points, valid, centers, frames, gripper
+    )
