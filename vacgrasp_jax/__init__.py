@@ -1,5 +1,18 @@
 """vacgrasp_jax: differentiable grasp quality of a soft vacuum gripper, in JAX."""
 
+from vacgrasp_jax.camera import (
+    Camera,
+    Observation,
+    RenderSettings,
+    add_depth_noise,
+    depth_to_points,
+    look_at,
+    observe,
+    render_depth,
+    scene_triangles,
+)
+from vacgrasp_jax.config import ConfigError, SynthesisConfig, config_to_dict, load_config
+from vacgrasp_jax.dataset import DatasetError, DatasetWriter, open_dataset
 from vacgrasp_jax.meshes import (
     MeshError,
     MeshWarning,
@@ -8,19 +21,27 @@ from vacgrasp_jax.meshes import (
     mesh_from_arrays,
     nsvr,
     nsvr_class,
+    pose_mesh,
     to_trimesh,
 )
 from vacgrasp_jax.objects import OBJECT_NAMES, default_objects, make_object
 from vacgrasp_jax.pad import PadLayout, pad_layout
+from vacgrasp_jax.patches import PATCH_SIZE, empty_patch, patch_from_points, patches_from_points
 from vacgrasp_jax.projection import project_pad
 from vacgrasp_jax.qp import QPSolution, solve_weights
 from vacgrasp_jax.quality import GraspDetails, grasp_details, grasp_quality
 from vacgrasp_jax.reference import grasp_quality_reference, solve_weights_reference
+from vacgrasp_jax.synthesis import synthesize
 from vacgrasp_jax.types import GraspResult, Gripper, Mesh, PadContact, Settings
 from vacgrasp_jax.wrench import GraspMatrix, grasp_matrix
 
 __all__ = [
     "OBJECT_NAMES",
+    "PATCH_SIZE",
+    "Camera",
+    "ConfigError",
+    "DatasetError",
+    "DatasetWriter",
     "GraspDetails",
     "GraspMatrix",
     "GraspResult",
@@ -28,24 +49,41 @@ __all__ = [
     "Mesh",
     "MeshError",
     "MeshWarning",
+    "Observation",
     "PadContact",
     "PadLayout",
     "QPSolution",
+    "RenderSettings",
     "Settings",
+    "SynthesisConfig",
+    "add_depth_noise",
+    "config_to_dict",
     "default_objects",
+    "depth_to_points",
+    "empty_patch",
     "grasp_details",
     "grasp_matrix",
     "grasp_quality",
     "grasp_quality_reference",
+    "load_config",
     "load_folder",
     "load_mesh",
+    "look_at",
     "make_object",
     "mesh_from_arrays",
     "nsvr",
     "nsvr_class",
+    "observe",
+    "open_dataset",
     "pad_layout",
+    "patch_from_points",
+    "patches_from_points",
+    "pose_mesh",
     "project_pad",
+    "render_depth",
+    "scene_triangles",
     "solve_weights",
     "solve_weights_reference",
+    "synthesize",
     "to_trimesh",
 ]

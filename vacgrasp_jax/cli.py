@@ -482,6 +482,44 @@ def _dataclass_dict(value) -> dict[str, Any]:
 # Parser and entry point.
 
 
+def _cmd_synthesize(args: argparse.Namespace) -> int:
+    from vacgrasp_jax.config import ConfigError, load_config
+    from vacgrasp_jax.dataset import DatasetError
+    from vacgrasp_jax.meshes import MeshError
+    from vacgrasp_jax.synthesis import synthesize
+
+    try:
+        config = load_config(args.config, args.set)
+    except (ConfigError, OSError) as error:
+        raise CliError(str(error)) from None
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"{out}: output is not a folder")
+    try:
+        _progress(f"synthesising {config.grasps.count} grasps ({args.backend}) into {out}")
+        totals = synthesize(
+            config, out, backend=args.backend, workers=args.workers, quiet=args.quiet
+        )
+    except (DatasetError, MeshError, ValueError) as error:
+        raise CliError(str(error)) from None
+    except PermissionError as error:
+        raise CliError(f"{out}: cannot write: {error.strerror}") from None
+    except ImportError as error:
+        raise CliError(str(error)) from None
+    rate = totals["computed_units"] and totals["grasps"] / max(totals["seconds"], 1e-9)
+    summary = {k: totals[k] for k in ("grasps", "kept", "discarded", "bytes", "seconds")}
+    summary["stats"] = totals["stats"]
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(
+            f"{out}: {totals['grasps']} grasps ({totals['kept']} with q > {config.grasps.q_min}, "
+            f"{totals['discarded']} discarded), {totals['bytes'] / 1e6:.1f} MB, "
+            f"{totals['seconds']:.1f} s this run ({rate:.0f} grasps/s overall)"
+        )
+    return 0
+
+
 def _add_pose(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "mesh",
@@ -550,6 +588,29 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma-separated object names (default: all embedded objects)",
     )
     demo.set_defaults(run=_cmd_demo)
+
+    synth = commands.add_parser(
+        "synthesize", help="synthesise a labelled dataset of depth patches from a config"
+    )
+    synth.add_argument("--config", required=True, help="experiment TOML (see experiments/)")
+    synth.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value, e.g. --set grasps.count=1000 (repeatable)",
+    )
+    synth.add_argument("--out", required=True, help="dataset folder (resumed when it exists)")
+    synth.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="local devices or a Ray cluster",
+    )
+    synth.add_argument("--workers", type=_positive_int, default=2, help="Ray workers (default 2)")
+    synth.add_argument("--quiet", action="store_true", help="no progress bar")
+    synth.add_argument("--json", action="store_true", help="print the totals as JSON")
+    synth.set_defaults(run=_cmd_synthesize)
     return parser
 
 

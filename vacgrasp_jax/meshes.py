@@ -16,6 +16,7 @@ import math
 import warnings
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import trimesh
@@ -166,6 +167,30 @@ def load_folder(path: str | Path, units: str = "m", on_error: str = "raise") -> 
     if not meshes:
         raise MeshError(f"{folder}: none of its {len(files)} mesh files could be loaded")
     return meshes
+
+
+def pose_mesh(mesh: Mesh, pose: jax.Array) -> Mesh:
+    """`mesh` moved by a similarity transform: p ↦ A p + t with `pose` = [[A, t], [0, 1]] and
+    A = s R (R a rotation, s > 0 a uniform scale). Traceable; the face order (clusters) is kept.
+
+    Args:
+      mesh: the object in its own frame [m].
+      pose: (4, 4) object-to-world transform, rotation times uniform scale in its top-left block.
+    """
+    pose = jnp.asarray(pose, mesh.triangles.dtype)
+    a, t = pose[:3, :3], pose[:3, 3]
+    scale = jnp.linalg.norm(a[:, 0])
+    move = lambda x: x @ a.T + t  # noqa: E731
+    return Mesh(
+        triangles=jnp.where(mesh.valid[:, None, None], move(mesh.triangles), 0.0),
+        valid=mesh.valid,
+        centers=move(mesh.centers),
+        radii=jnp.where(mesh.radii >= 0, mesh.radii * scale, mesh.radii),
+        cluster_centers=move(mesh.cluster_centers),
+        cluster_radii=jnp.where(
+            mesh.cluster_radii >= 0, mesh.cluster_radii * scale, mesh.cluster_radii
+        ),
+    )
 
 
 def to_trimesh(mesh: Mesh) -> trimesh.Trimesh:

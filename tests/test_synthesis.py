@@ -1,0 +1,232 @@
+"""Dataset synthesis: plans, records, determinism across devices and Ray workers, kill -9 resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vacgrasp_jax.config import config_from_dict, load_config
+from vacgrasp_jax.dataset import DatasetError, open_dataset
+from vacgrasp_jax.synthesis import plan_units, split_objects, synthesize, unit_seed
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = {
+    "seed": 3,
+    "objects": {"names": ["box", "can", "cup"]},
+    "grasps": {"count": 48, "unit_size": 8},
+    "split": {"test_objects": ["cup"]},
+}
+
+
+def _toml(path: Path, data: dict) -> Path:
+    lines = [f"seed = {data['seed']}"]
+    for section, values in data.items():
+        if isinstance(values, dict):
+            lines.append(f"[{section}]")
+            lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {
+        str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()
+    }
+
+
+def _env(**extra: str) -> dict[str, str]:
+    env = dict(os.environ)
+    env.setdefault("JAX_PLATFORMS", "cpu")
+    env.update(extra)
+    return env
+
+
+@pytest.fixture(scope="session")
+def tiny_config():
+    return config_from_dict(TINY)
+
+
+@pytest.fixture(scope="session")
+def reference(tmp_path_factory, tiny_config) -> Path:
+    """The tiny dataset, made uninterrupted in this process (one CPU device)."""
+    out = tmp_path_factory.mktemp("reference") / "ds"
+    totals = synthesize(tiny_config, out, quiet=True)
+    assert totals["grasps"] == 48 and totals["units"] == 6
+    return out
+
+
+def test_plan_is_object_wise_and_seeds_are_independent(tiny_config):
+    names = ["box", "can", "cup"]
+    units = plan_units(names, tiny_config)
+    assert sum(u.size for u in units) == 48 and len({u.unit_id for u in units}) == len(units)
+    assert {u.split for u in units if u.object_id == 2} == {"test"}
+    assert {u.split for u in units if u.object_id < 2} == {"train"}
+    seeds = {u.seed for u in units}
+    assert len(seeds) == len(units)
+    # A unit's seed depends only on (experiment seed, object, chunk).
+    assert units[3].seed == unit_seed(3, units[3].object_id, units[3].chunk)
+    assert unit_seed(4, 0, 0) != unit_seed(3, 0, 0)
+    # A seeded fractional split holds out whole objects, the same ones every time.
+    cfg = config_from_dict({"seed": 1, "split": {"test_fraction": 0.3}})
+    split = split_objects([f"o{i}" for i in range(10)], cfg)
+    assert sum(v == "test" for v in split.values()) == 3
+    assert split == split_objects([f"o{i}" for i in range(10)], cfg)
+
+
+def test_records_are_consistent(reference):
+    ds = open_dataset(reference)
+    ds.verify()
+    assert ds.counts()["records"] == 48
+    centres = []
+    assert ds.metadata["objects"] == ["box", "can", "cup"]
+    for unit in ds.units:
+        r = ds.load_unit(unit.unit)
+        n = len(r["q"])
+        assert n == 8 and np.all((r["q"] > 0) & (r["q"] <= 1))
+        assert np.all(np.isfinite(r["patch"])) and r["patch"].shape == (n, 3, 24, 24)
+        assert len(set(r["seed"].tolist())) == 1 and list(r["index"]) == list(range(n))
+        # Contact points lie on the posed object, which rests on the table (z >= 0) ...
+        assert np.all(r["center"][:, 2] >= -1e-5)
+        # ... and in front of the unit's camera (CCS z > 0).
+        cam = r["camera_pose"][0]
+        local = (r["center"] - cam[:3, 3]) @ cam[:3, :3]
+        assert np.all(local[:, 2] > 0.1)
+        centres.append(r["patch"][:, 2, 11:13, 11:13].mean(axis=(1, 2)))
+        assert np.allclose(np.linalg.norm(r["approach"], axis=1), 1, atol=1e-5)
+    # The patch centre sees the contact surface: its z is near 0 (noise σ = 2 mm, averaged) for
+    # most grasps (not all: near an edge or a rim the centre cells also hold the surface beyond).
+    assert np.mean(np.abs(np.concatenate(centres)) < 0.002) >= 0.6
+    units = {u.unit: u.split for u in ds.units}
+    assert sorted(set(units.values())) == ["test", "train"]
+
+
+@pytest.mark.slow
+def test_same_bytes_with_two_devices(reference, tmp_path):
+    """A run on two (forced) CPU devices writes exactly the bytes of the one-device run."""
+    config = _toml(tmp_path / "tiny.toml", TINY)
+    out = tmp_path / "two"
+    code = (
+        "import jax, sys; assert len(jax.devices()) == 2, jax.devices();"
+        "from vacgrasp_jax.cli import main; sys.exit(main(sys.argv[1:]))"
+    )
+    env = _env(XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    run = subprocess.run(
+        [sys.executable, "-c", code, "synthesize", "--config", str(config), "--out", str(out), "--quiet"],
+        env=env, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    assert _files(out) == _files(reference)
+
+
+@pytest.mark.slow
+def test_kill_and_resume_gives_the_same_dataset(reference, tmp_path):
+    """kill -9 in the middle of a run, then the same command again: the same bytes, manifest too."""
+    config = _toml(tmp_path / "tiny.toml", TINY)
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "vacgrasp_jax", "synthesize", "--config", str(config), "--out", str(out), "--quiet"]  # fmt: skip
+    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and proc.poll() is None:
+        if len(list((out / "shards").glob("*.npz"))) >= 2:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    partial = open_dataset(out, allow_incomplete=True)
+    assert not partial.complete and 0 < len(partial.units) < 6
+    run = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    assert _files(out) == _files(reference)
+
+
+def test_corrupted_shard_is_detected(reference, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(reference, copy)
+    shard = sorted((copy / "shards").glob("*.npz"))[1]
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match=shard.name):
+        open_dataset(copy).verify()
+
+
+@pytest.mark.slow
+def test_ray_workers_make_the_same_dataset(reference, tmp_path, tiny_config):
+    pytest.importorskip("ray", reason="Ray is an optional extra: pip install 'vacgrasp_jax[ray]'")
+    outputs = {}
+    for workers in (1, 2):
+        out = tmp_path / f"ray{workers}"
+        code = "import sys; from vacgrasp_jax.cli import main; sys.exit(main(sys.argv[1:]))"
+        config = _toml(tmp_path / "tiny.toml", TINY)
+        run = subprocess.run(
+            [sys.executable, "-c", code, "synthesize", "--config", str(config), "--out", str(out),
+             "--backend", "ray", "--workers", str(workers), "--quiet"],
+            env=_env(), capture_output=True, text=True, timeout=900,
+        )  # fmt: skip
+        assert run.returncode == 0, run.stderr[-2000:]
+        outputs[workers] = _files(out)
+    assert outputs[1] == outputs[2] == _files(reference)
+
+
+def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "vacgrasp_jax", *args], cwd=cwd, env=_env(),
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+
+
+def test_cli_bad_config_and_output(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[grasps]\ncout = 5\n")
+    run = _cli("synthesize", "--config", str(bad), "--out", str(tmp_path / "o"), cwd=tmp_path)
+    assert run.returncode == 2 and "did you mean 'count'" in run.stderr
+    assert len(run.stderr.strip().splitlines()) == 1 and "Traceback" not in run.stderr
+    good = _toml(tmp_path / "good.toml", TINY)
+    run = _cli("synthesize", "--config", str(good), "--set", "grasps.count=ten", "--out", str(tmp_path / "o"), cwd=tmp_path)  # fmt: skip
+    assert run.returncode == 2 and "grasps.count" in run.stderr
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    run = _cli("synthesize", "--config", str(good), "--out", str(blocker / "ds"), cwd=tmp_path)
+    last = run.stderr.strip().splitlines()[-1]
+    assert (
+        run.returncode == 2
+        and last.startswith("vacgrasp: error:")
+        and "Traceback" not in run.stderr
+    )
+
+
+def test_broken_mesh_is_skipped_and_recorded(tmp_path):
+    folder = tmp_path / "meshes"
+    folder.mkdir()
+    import trimesh
+
+    trimesh.creation.box((0.06, 0.05, 0.04)).export(folder / "brick.stl")
+    (folder / "broken.obj").write_text("v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    cfg = config_from_dict(
+        {"objects": {"source": str(folder)}, "grasps": {"count": 8, "unit_size": 8}, "split": {"test_fraction": 0.0}}
+    )  # fmt: skip
+    with pytest.warns(UserWarning, match="broken.obj"):
+        totals = synthesize(cfg, tmp_path / "ds", quiet=True)
+    assert totals["grasps"] == 8
+    ds = open_dataset(tmp_path / "ds")
+    assert ds.metadata["objects"] == ["brick"]
+    assert any("broken.obj" in source for source in ds.skipped)
+
+
+def test_shipped_experiments_load():
+    for path in sorted((REPO / "experiments").glob("*.toml")):
+        cfg = load_config(path)
+        assert cfg.grasps.count >= 1
+    paper = load_config(REPO / "experiments" / "paper.toml")
+    assert paper.grasps.count >= 100_000

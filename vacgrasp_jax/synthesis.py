@@ -1,0 +1,623 @@
+"""Dataset synthesis (paper IV-H, Algorithm 1): labelled depth patches by the million.
+
+A run is planned as *work units*: chunks of `grasps.unit_size` grasps of one object, each with its
+own seed, derived from the experiment seed, the object's index and the chunk's index alone. Every
+random draw of a unit comes from its seed, so a unit's records do not depend on which device or
+worker computed it, nor on what ran before: the dataset is the same whatever the number of devices
+or Ray workers, and a killed run resumes by computing the units the manifest does not list.
+
+One unit (S-1.01 … S-1.06 and the simulation, per grasp):
+
+  1. Scene: the object, rescaled by s ~ U(`scene.scale`) and turned by a uniformly random rotation
+     ("table": SO(3); "upright": a yaw), rests on the table plane z = 0, centred on the origin.
+     The table (a 2 m square) is seen by the camera but takes no part in the grasp quality, as in
+     the paper (the pad acts on the object alone).
+  2. Candidates: contact points c drawn area-weighted on the posed surface; approach d uniform in
+     the cone of `grasps.cone_angle_deg` about the inward normal ("se3") or straight down ("se2");
+     roll uniform in [0, 2π).
+  3. Camera (`camera.*`): one per unit, at a random distance, elevation and azimuth around the
+     object, looking at its centre (with jitter), as the static camera of closed-loop grasping
+     looks at the clutter; it renders one depth image with Gaussian depth noise σ_C. Candidates
+     on faces turned away from it are not drawn; one whose contact point the camera does not see
+     (its pixel's depth is not c's: occluded, or a crack) is replaced by the next: `_OVERSAMPLE`
+     candidates per grasp are drawn, and the first visible ones are kept, in order.
+  4. Label: `grasp_quality` on the posed object; patch: `patch_from_points` on the points of the
+     image window around c's pixel that can hold the pad's footprint (the whole cloud gives the
+     same patch; the window only saves work).
+
+Units are computed `len(jax.local_devices())` at a time, one per device, or on Ray
+workers (`backend="ray"`, `pip install vacgrasp_jax[ray]`); the host writes finished units with
+`dataset.DatasetWriter` (atomic, checksummed shards, see there).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import sys
+import time
+import warnings
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import SingleDeviceSharding
+
+from vacgrasp_jax.camera import (
+    Camera,
+    RenderSettings,
+    add_depth_noise,
+    depth_to_points,
+    look_at,
+    render_depth,
+)
+from vacgrasp_jax.config import SynthesisConfig, config_to_dict
+from vacgrasp_jax.dataset import DatasetWriter
+from vacgrasp_jax.geometry import frame_from_approach
+from vacgrasp_jax.meshes import MeshError, MeshWarning, load_folder, pose_mesh, to_trimesh
+from vacgrasp_jax.objects import default_objects
+from vacgrasp_jax.patches import patch_from_points
+from vacgrasp_jax.quality import _single
+from vacgrasp_jax.sampling import cone_directions
+from vacgrasp_jax.types import Mesh
+
+__all__ = [
+    "Unit",
+    "Synthesizer",
+    "load_objects",
+    "plan_units",
+    "split_objects",
+    "synthesize",
+    "unit_seed",
+]
+
+# Candidates drawn per grasp of a unit; the first visible ones are kept.
+_OVERSAMPLE = 1.25
+# A contact point is visible when the camera's first hit along its ray lies within this of it [m].
+_VISIBLE_TOL = 2.5e-3
+# Contact points lie within this of their object's centre [m] (sets the patch window).
+_REACH = 0.15
+# Faces seen at more than this incidence angle give no contact points (depth sensors return
+# little at grazing angles, and the patch would show mostly the neighbouring faces) [rad].
+_GRAZING = math.radians(70.0)
+# Half side of the table square [m].
+_TABLE = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Unit:
+    """One work unit: `size` grasps of object `object_id`, drawn from `seed`."""
+
+    unit_id: int
+    object_id: int
+    chunk: int
+    split: str
+    size: int
+    seed: int
+
+
+def unit_seed(seed: int, object_id: int, chunk: int) -> int:
+    """The seed of chunk `chunk` of object `object_id` (a uint64), independent of everything else."""
+    sequence = np.random.SeedSequence(entropy=seed, spawn_key=(object_id, chunk))
+    return int(sequence.generate_state(1, np.uint64)[0])
+
+
+def split_objects(names: Sequence[str], config: SynthesisConfig) -> dict[str, str]:
+    """Object-wise train/test split: `split.test_objects`, else a seeded `split.test_fraction`."""
+    names = list(names)
+    if config.split.test_objects:
+        missing = sorted(set(config.split.test_objects) - set(names))
+        if missing:
+            raise ValueError(f"split.test_objects: not among the objects: {', '.join(missing)}")
+        test = set(config.split.test_objects)
+    elif config.split.test_fraction > 0 and len(names) > 1:
+        rng = np.random.default_rng(np.random.SeedSequence(entropy=config.seed, spawn_key=(2**31,)))
+        k = min(len(names) - 1, max(1, round(config.split.test_fraction * len(names))))
+        test = {names[i] for i in rng.permutation(len(names))[:k]}
+    else:
+        test = set()
+    if test >= set(names):
+        raise ValueError("split: every object is a test object; nothing is left for training")
+    return {name: "test" if name in test else "train" for name in names}
+
+
+def plan_units(names: Sequence[str], config: SynthesisConfig) -> list[Unit]:
+    """All work units of the experiment, in order (unit ids are stable for a config)."""
+    grasps = config.grasps
+    n_objects = len(names)
+    if grasps.per_object:
+        counts = [grasps.count] * n_objects
+    else:
+        base, extra = divmod(grasps.count, n_objects)
+        counts = [base + (i < extra) for i in range(n_objects)]
+    # Unit ids leave room for every object's chunks, so adding grasps keeps existing ids.
+    stride = max(1, math.ceil(max(counts) / grasps.unit_size))
+    splits = split_objects(names, config)
+    units = []
+    for object_id, (name, count) in enumerate(zip(names, counts)):
+        for chunk in range(math.ceil(count / grasps.unit_size)):
+            size = min(grasps.unit_size, count - chunk * grasps.unit_size)
+            units.append(
+                Unit(
+                    unit_id=object_id * stride + chunk,
+                    object_id=object_id,
+                    chunk=chunk,
+                    split=splits[name],
+                    size=size,
+                    seed=unit_seed(config.seed, object_id, chunk),
+                )
+            )
+    return units
+
+
+def load_objects(config: SynthesisConfig) -> tuple[dict[str, Mesh], list[tuple[str, str]]]:
+    """The experiment's meshes by name, and the (file, error) of each mesh file that was skipped.
+
+    Broken files in a folder are skipped (`objects.on_error = "skip"`, the default: one bad scan
+    should not stop a million-grasp run, and the manifest records it) or stop the run ("raise").
+    """
+    objects = config.objects
+    if objects.embedded:
+        meshes = default_objects()
+        skipped: list[tuple[str, str]] = []
+    else:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", MeshWarning)
+            meshes = load_folder(objects.source, units=objects.units, on_error=objects.on_error)
+        skipped = []
+        for warning in caught:
+            if issubclass(warning.category, MeshWarning):
+                message = str(warning.message)
+                if message.startswith("skipped "):
+                    file, _, error = message[len("skipped ") :].partition(": ")
+                    skipped.append((file, error))
+                warnings.warn(message, MeshWarning, stacklevel=2)
+    if objects.names:
+        missing = [n for n in objects.names if n not in meshes]
+        if missing:
+            raise MeshError(f"{objects.source}: objects not found: {', '.join(missing)}")
+        meshes = {n: meshes[n] for n in objects.names}
+    return dict(sorted(meshes.items())), skipped
+
+
+def _camera(config: SynthesisConfig) -> Camera:
+    fx, fy, cx, cy = config.camera.intrinsics
+    c = config.camera
+    return Camera(width=c.width, height=c.height, fx=fx, fy=fy, cx=cx, cy=cy, noise=c.noise_sigma)
+
+
+def _window(config: SynthesisConfig) -> tuple[int, int]:
+    """Size of the image window around a contact point's pixel that holds the pad's footprint
+    (±r_G, corners included) for contact points at least `camera.distance[0] − _REACH` from the
+    camera (objects up to `_REACH` from their centre)."""
+    camera = _camera(config)
+    near = max(config.camera.distance[0] - _REACH, 0.05)
+    reach = config.gripper.pad_radius * math.sqrt(2)
+    return tuple(2 * (math.ceil(f * reach / near) + 1) + 1 for f in (camera.fy, camera.fx))
+
+
+def _table() -> Mesh:
+    from vacgrasp_jax.meshes import mesh_from_arrays
+
+    vertices = np.array(
+        [
+            [-_TABLE, -_TABLE, 0.0],
+            [_TABLE, -_TABLE, 0.0],
+            [_TABLE, _TABLE, 0.0],
+            [-_TABLE, _TABLE, 0.0],
+        ]
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", MeshWarning)  # a square is open by nature
+        return mesh_from_arrays(vertices, np.array([[0, 1, 2], [0, 2, 3]]), name="table")
+
+
+def _surface(mesh: Mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vertices, faces and outward face normals of a mesh, for host-side sampling."""
+    tm = to_trimesh(mesh)
+    return (
+        np.asarray(tm.vertices, np.float64),
+        np.asarray(tm.faces, np.int64),
+        np.asarray(tm.face_normals, np.float64),
+    )
+
+
+def _random_rotation(rng: np.random.Generator, mode: str) -> np.ndarray:
+    if mode == "upright":
+        yaw = rng.random() * 2 * math.pi
+        c, s = math.cos(yaw), math.sin(yaw)
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    q = rng.normal(size=4)  # a normalised Gaussian 4-vector is a uniform unit quaternion
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _sample_unit(
+    seed: int, surface: tuple[np.ndarray, np.ndarray, np.ndarray], config: SynthesisConfig, n: int
+) -> dict[str, np.ndarray]:
+    """Host-side draws of one unit: the scene, its camera and `n` candidate grasps.
+
+    Candidates are drawn area-weighted on the faces the camera sees at less than `_GRAZING`
+    incidence; the render then checks occlusion.
+    """
+    rng = np.random.default_rng(seed)
+    vertices, faces, normals = surface
+    lo, hi = config.scene.scale
+    scale = lo + (hi - lo) * rng.random()
+    rotation = _random_rotation(rng, config.scene.pose)
+    posed = scale * vertices @ rotation.T
+    low, high = posed.min(axis=0), posed.max(axis=0)
+    translation = np.array([-(low[0] + high[0]) / 2, -(low[1] + high[1]) / 2, -low[2]])
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = scale * rotation, translation
+    tri = posed[faces] + translation
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    outward = normals @ rotation.T
+
+    cam = config.camera
+    target = np.array([0.0, 0.0, (high[2] - low[2]) / 2])
+    elevation = math.radians(
+        cam.elevation_deg[0] + (cam.elevation_deg[1] - cam.elevation_deg[0]) * rng.random()
+    )
+    azimuth = 2 * math.pi * rng.random()
+    distance = cam.distance[0] + (cam.distance[1] - cam.distance[0]) * rng.random()
+    direction = np.array(
+        [
+            math.cos(elevation) * math.cos(azimuth),
+            math.cos(elevation) * math.sin(azimuth),
+            math.sin(elevation),
+        ]
+    )
+    eye = target + distance * direction
+    axis = cone_directions(-direction[None], math.radians(cam.jitter_deg), rng)[0]
+    look = eye + distance * axis
+
+    to_eye = eye - tri.mean(axis=1)
+    to_eye /= np.linalg.norm(to_eye, axis=1, keepdims=True)
+    facing = np.einsum("ij,ij->i", to_eye, outward) > math.cos(_GRAZING)
+    weights = np.where(facing, area, 0.0)
+    if weights.sum() <= 0:
+        raise ValueError(f"unit seed {seed}: no face of the object is turned towards the camera")
+    cumulative = np.cumsum(weights)
+    face = np.minimum(
+        np.searchsorted(cumulative, rng.random(n) * cumulative[-1], side="right"), len(faces) - 1
+    )
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1
+    u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
+    t = tri[face]
+    centers = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+    if config.grasps.mode == "se3":
+        approaches = cone_directions(-outward[face], config.grasps.cone_angle, rng)
+    else:
+        approaches = np.tile([0.0, 0.0, -1.0], (n, 1))
+    rolls = rng.random(n) * 2 * math.pi
+    return {
+        "center": centers.astype(np.float32),
+        "approach": approaches.astype(np.float32),
+        "roll": rolls.astype(np.float32),
+        "eye": eye.astype(np.float32),
+        "look": look.astype(np.float32),
+        "scale": np.float32(scale),
+        "object_pose": pose.astype(np.float32),
+    }
+
+
+def _key_data(seed: int) -> np.ndarray:
+    """Threefry key data (2 uint32) of the unit's noise, from its seed."""
+    return np.random.SeedSequence(seed).generate_state(2, np.uint32)
+
+
+class Synthesizer:
+    """Computes the records of work units of one experiment; compiled functions are shared.
+
+    `run(units)` takes units of one object and computes them one per local device at a time: each
+    unit's inputs are placed on its device (`jax.sharding.SingleDeviceSharding`) and its programs
+    are dispatched asynchronously, so the devices run concurrently. A unit is always the same
+    program with the same shapes, on one device, whatever the device count: its bytes do not
+    depend on it. (A unit axis sharded with `NamedSharding` ran, but XLA partitions such a program
+    differently from the one-device one, and patches differed in the last bits.)
+    """
+
+    def __init__(self, config: SynthesisConfig, meshes: dict[str, Mesh]):
+        self.config = config
+        self.names = list(meshes)
+        self.meshes = [meshes[n] for n in self.names]
+        self._surfaces: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self.camera = _camera(config)
+        self.size = _window(config)
+        self.render = RenderSettings(max_blocks=_blocks(self.camera))
+        self.table = _table()
+        self.devices = jax.local_devices()
+        self._observe = jax.jit(self._observe_unit)
+        self._label = jax.jit(self._label_unit)
+
+    # Traced parts.
+
+    def _observe_unit(self, mesh, poses, eyes, looks, centers, approaches, rolls, keys):
+        """One unit: render its camera's image once, then each candidate's patch and visibility."""
+        gripper, camera = self.config.gripper, self.camera
+        h, w = self.size
+
+        def one_unit(pose, eye, look, centers, approaches, rolls, key):
+            key = jax.random.wrap_key_data(key)
+            obj = pose_mesh(mesh, pose)
+            triangles = jnp.concatenate([obj.triangles, self.table.triangles])
+            valid = jnp.concatenate([obj.valid, self.table.valid])
+            camera_pose = look_at(eye, look)
+            depth, overflow = render_depth(triangles, valid, camera_pose, camera, self.render)
+            noisy = add_depth_noise(depth, key, camera.noise)
+            # Zero margins so that every window lies inside the padded image.
+            padded = jnp.pad(noisy, ((h // 2, h // 2), (w // 2, w // 2)))
+            clean = jnp.pad(depth, ((h // 2, h // 2), (w // 2, w // 2)))
+            rotation, origin = camera_pose[:3, :3], camera_pose[:3, 3]
+
+            def one(args):
+                c, d, roll = args
+                local = rotation.T @ (c - origin)
+                z = jnp.maximum(local[2], 1e-6)
+                col = jnp.round(camera.cx + camera.fx * local[0] / z).astype(jnp.int32)
+                row = jnp.round(camera.cy + camera.fy * local[1] / z).astype(jnp.int32)
+                inside = (row >= 0) & (row < camera.height) & (col >= 0) & (col < camera.width)
+                row, col = jnp.clip(row, 0, camera.height - 1), jnp.clip(col, 0, camera.width - 1)
+                seen = clean[row + h // 2, col + w // 2]
+                visible = inside & (local[2] > 0) & (jnp.abs(seen - local[2]) <= _VISIBLE_TOL)
+                window = jax.lax.dynamic_slice(padded, (row, col), (h, w))
+                corner = jnp.stack([row - h // 2, col - w // 2])
+                points, mask = depth_to_points(window, camera_pose, camera, corner)
+                patch = patch_from_points(points, mask, c, frame_from_approach(d, roll), gripper)
+                return patch, visible
+
+            patches, visible = jax.lax.map(one, (centers, approaches, rolls), batch_size=16)
+            return patches, visible, camera_pose, overflow
+
+        return one_unit(poses, eyes, looks, centers, approaches, rolls, keys)
+
+    def _label_unit(self, mesh, poses, centers, approaches, rolls):
+        """One unit: the quality of each chosen grasp on the posed object."""
+        gripper, settings = self.config.gripper, self.config.settings
+
+        obj = pose_mesh(mesh, poses)
+        return jax.lax.map(
+            lambda g: _single(obj, g[0], g[1], g[2], gripper, settings),
+            (centers, approaches, rolls),
+            batch_size=settings.batch_size,
+        )
+
+    # Host side.
+
+    def surface(self, object_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if object_id not in self._surfaces:
+            self._surfaces[object_id] = _surface(self.meshes[object_id])
+        return self._surfaces[object_id]
+
+    def run(self, units: Sequence[Unit]) -> list[tuple[dict[str, np.ndarray], dict[str, int]]]:
+        """Records and stats of `units` (all of one object), one unit per local device at a time."""
+        units = list(units)
+        if not units:
+            return []
+        if len({u.object_id for u in units}) != 1:
+            raise ValueError("Synthesizer.run: give units of one object at a time")
+        n_dev = len(self.devices)
+        out = []
+        for start in range(0, len(units), n_dev):
+            out.extend(self._run_group(units[start : start + n_dev]))
+        return out
+
+    def _run_group(self, units: list[Unit]) -> list[tuple[dict[str, np.ndarray], dict[str, int]]]:
+        """Units of one object, unit i on local device i: each unit is one program on one device,
+        the same program whatever the device count, so its bytes are too."""
+        object_id = units[0].object_id
+        size = self.config.grasps.unit_size
+        n_candidates = math.ceil(_OVERSAMPLE * size)
+        draws = [
+            _sample_unit(u.seed, self.surface(object_id), self.config, n_candidates) for u in units
+        ]
+        placed = []
+        for unit, draw, device in zip(units, draws, self.devices):
+            put = functools.partial(jax.device_put, device=SingleDeviceSharding(device))
+            mesh = put(self.meshes[object_id])
+            pose = put(draw["object_pose"])
+            observed = self._observe(  # dispatched asynchronously: the devices run concurrently
+                mesh, pose, put(draw["eye"]), put(draw["look"]), put(draw["center"]),
+                put(draw["approach"]), put(draw["roll"]), put(_key_data(unit.seed)),
+            )  # fmt: skip
+            placed.append((put, mesh, pose, observed))
+        chosen, labels = [], []
+        for draw, (put, mesh, pose, (_, visible, _, _)) in zip(draws, placed):
+            pick = _first_visible(np.asarray(visible), size)
+            chosen.append(pick)
+            grasp = [put(draw[k][pick]) for k in ("center", "approach", "roll")]
+            labels.append(self._label(mesh, pose, *grasp))
+        out = []
+        for unit, draw, pick, (_, _, _, observed), result in zip(
+            units, draws, chosen, placed, labels
+        ):
+            patches, visible, camera_pose, overflow = (np.asarray(x) for x in observed)
+            n = unit.size
+            pick = pick[:n]
+            records = {
+                "patch": patches[pick],
+                "q": np.asarray(result.q)[:n],
+                "feasible": np.asarray(result.feasible)[:n],
+                "pressure": np.asarray(result.pressure)[:n],
+                "object_id": np.full(n, unit.object_id, np.int32),
+                "scale": np.full(n, draw["scale"], np.float32),
+                "object_pose": np.broadcast_to(draw["object_pose"], (n, 4, 4)),
+                "camera_pose": np.broadcast_to(camera_pose, (n, 4, 4)),
+                "center": draw["center"][pick],
+                "approach": draw["approach"][pick],
+                "roll": draw["roll"][pick],
+                "seed": np.full(n, unit.seed, np.uint64),
+                "index": np.arange(n, dtype=np.int32),
+            }
+            stats = {
+                "occluded": int(np.sum(~visible[pick])),
+                "render_overflow": int(overflow),
+                "quality_overflow": int(np.sum(np.asarray(result.overflow)[:n])),
+            }
+            out.append((records, stats))
+        return out
+
+
+def _blocks(camera: Camera) -> int:
+    """Rasteriser tile budget for a whole image: the table fills it (one tile per 4 × 4 pixels),
+    and a dense scan that fills it as well needs about as many again, front and back."""
+    tiles = math.ceil(camera.height / 4) * math.ceil(camera.width / 4)
+    return 1 << math.ceil(math.log2(6 * tiles))
+
+
+def _first_visible(visible: np.ndarray, size: int) -> np.ndarray:
+    """Indices of the first `size` visible candidates, in order; occluded ones fill in (and are
+    counted as `occluded`) only when too few are visible."""
+    order = np.concatenate([np.flatnonzero(visible), np.flatnonzero(~visible)])
+    return order[:size]
+
+
+def _progress(total: int, done: int, quiet: bool):
+    """A tqdm bar over grasps (rate and ETA), on stderr; disabled when quiet."""
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total,
+        initial=done,
+        unit="grasp",
+        disable=quiet,
+        file=sys.stderr,
+        dynamic_ncols=True,
+        smoothing=0.1,
+    )
+
+
+def synthesize(
+    config: SynthesisConfig,
+    out_dir: str | Path,
+    *,
+    backend: str = "local",
+    workers: int = 2,
+    quiet: bool = False,
+    max_units: int | None = None,
+    on_unit: Callable[[Unit, dict[str, int]], None] | None = None,
+) -> dict[str, Any]:
+    """Synthesise (or resume) the dataset of `config` into `out_dir`.
+
+    Args:
+      config: the experiment (see `config.SynthesisConfig`).
+      out_dir: the dataset folder; an unfinished dataset of the same config there is resumed.
+      backend: "local" (all local JAX devices) or "ray" (a Ray cluster: the one `ray.init()` finds,
+        else a local one with `workers` CPUs).
+      workers: Ray worker processes (backend "ray").
+      quiet: no progress bar.
+      max_units: stop after computing this many units (the dataset stays resumable); for tests.
+      on_unit: called after each unit is written, with the unit and its stats.
+    Returns:
+      the manifest totals plus "stats" (occluded contact points, render and culling overflows)
+      and "seconds".
+    """
+    if backend not in ("local", "ray"):
+        raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+    meshes, skipped = load_objects(config)
+    names = list(meshes)
+    units = plan_units(names, config)
+    writer = DatasetWriter(
+        out_dir, config_to_dict(config), metadata={"objects": names}, q_min=config.grasps.q_min
+    )
+    with writer:
+        for file, error in skipped:
+            writer.skip(file, error)
+        done = writer.done_units()
+        todo = [u for u in units if u.unit_id not in done]
+        if max_units is not None:
+            todo = todo[:max_units]
+        stats = {"occluded": 0, "render_overflow": 0, "quality_overflow": 0}
+        total = sum(u.size for u in units)
+        bar = _progress(total, total - sum(u.size for u in units if u.unit_id not in done), quiet)
+        start = time.perf_counter()
+
+        def store(unit: Unit, records: dict[str, np.ndarray], unit_stats: dict[str, int]) -> None:
+            n_dropped = 0
+            if not config.grasps.store_discarded:
+                keep = records["q"] > config.grasps.q_min
+                n_dropped = int(np.sum(~keep))
+                records = {k: v[keep] for k, v in records.items()}
+            writer.write_unit(unit.unit_id, unit.split, records, n_dropped=n_dropped)
+            for key, value in unit_stats.items():
+                stats[key] += value
+            bar.update(unit.size)
+            if on_unit is not None:
+                on_unit(unit, unit_stats)
+
+        if backend == "local":
+            synth = Synthesizer(config, meshes)
+            n_dev = len(synth.devices)
+            for object_units in _by_object(todo):
+                for i in range(0, len(object_units), n_dev):
+                    group = object_units[i : i + n_dev]
+                    for unit, (records, unit_stats) in zip(group, synth.run(group)):
+                        store(unit, records, unit_stats)
+        else:
+            for unit, records, unit_stats in _run_ray(config, todo, workers):
+                store(unit, records, unit_stats)
+        bar.close()
+        seconds = time.perf_counter() - start
+        finished = writer.done_units()
+        if all(u.unit_id in finished for u in units):
+            totals = writer.finish(expected_units=[u.unit_id for u in units])
+        else:
+            totals = writer.manifest()["totals"]
+    return {**totals, "stats": stats, "seconds": seconds, "computed_units": len(todo)}
+
+
+def _by_object(units: Iterable[Unit]) -> list[list[Unit]]:
+    groups: dict[int, list[Unit]] = {}
+    for unit in units:
+        groups.setdefault(unit.object_id, []).append(unit)
+    return [groups[k] for k in sorted(groups)]
+
+
+# Ray: each worker process builds its own Synthesizer once (meshes, compiles) and computes units.
+
+_WORKER: dict[str, Any] = {}
+
+
+def _ray_unit(config_data: dict[str, Any], unit: Unit):
+    from vacgrasp_jax.config import config_from_dict
+
+    key = repr(sorted(config_data.items()))
+    if _WORKER.get("key") != key:
+        config = config_from_dict(config_data)
+        meshes, _ = load_objects(config)
+        _WORKER.update(key=key, synth=Synthesizer(config, meshes))
+    [(records, stats)] = _WORKER["synth"].run([unit])
+    return unit, records, stats
+
+
+def _run_ray(config: SynthesisConfig, units: list[Unit], workers: int):
+    """Compute `units` as Ray tasks (one unit each, results streamed back as they finish)."""
+    try:
+        import ray
+    except ImportError as error:
+        raise ImportError("backend 'ray' needs Ray: pip install 'vacgrasp_jax[ray]'") from error
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1)(_ray_unit)
+        data = config_to_dict(config)
+        pending = [task.remote(data, unit) for unit in units]
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(ready[0])
+    finally:
+        if started:
+            ray.shutdown()
