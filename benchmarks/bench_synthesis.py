@@ -78,7 +78,7 @@ def main() -> None:
             )
             t1 = time.perf_counter()
             patches, visible, camera_pose, _ = jax.block_until_ready(
-                synth._observe(mesh, draw["object_pose"], draw["eye"], draw["look"], draw["center"],
+                synth._observe(mesh, synth.table, draw["object_pose"], draw["eye"], draw["look"], draw["center"],
                                draw["approach"], draw["roll"], _key_data(unit.seed))
             )  # fmt: skip
             pick = _first_visible(np.asarray(visible), size)

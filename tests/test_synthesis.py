@@ -225,8 +225,10 @@ def test_broken_mesh_is_skipped_and_recorded(tmp_path):
 
 
 def test_shipped_experiments_load():
+    from vacgrasp_jax.experiment import load_experiment
+
     for path in sorted((REPO / "experiments").glob("*.toml")):
-        cfg = load_config(path)
+        cfg = load_experiment(path) if path.name.startswith("train") else load_config(path)
         assert cfg.grasps.count >= 1
     paper = load_config(REPO / "experiments" / "paper.toml")
     assert paper.grasps.count >= 100_000

@@ -11,6 +11,7 @@ from vacgrasp_jax.camera import (
     render_depth,
     scene_triangles,
 )
+from vacgrasp_jax.checkpoint import CheckpointError, Predictor, load_model
 from vacgrasp_jax.config import ConfigError, SynthesisConfig, config_to_dict, load_config
 from vacgrasp_jax.dataset import DatasetError, DatasetWriter, open_dataset
 from vacgrasp_jax.meshes import (
@@ -24,6 +25,14 @@ from vacgrasp_jax.meshes import (
     pose_mesh,
     to_trimesh,
 )
+from vacgrasp_jax.models import (
+    GACNN,
+    ModelConfig,
+    class_activation_map,
+    create_model,
+    describe,
+    model_config,
+)
 from vacgrasp_jax.objects import OBJECT_NAMES, default_objects, make_object
 from vacgrasp_jax.pad import PadLayout, pad_layout
 from vacgrasp_jax.patches import PATCH_SIZE, empty_patch, patch_from_points, patches_from_points
@@ -32,13 +41,16 @@ from vacgrasp_jax.qp import QPSolution, solve_weights
 from vacgrasp_jax.quality import GraspDetails, grasp_details, grasp_quality
 from vacgrasp_jax.reference import grasp_quality_reference, solve_weights_reference
 from vacgrasp_jax.synthesis import synthesize
+from vacgrasp_jax.train import TrainConfig, train
 from vacgrasp_jax.types import GraspResult, Gripper, Mesh, PadContact, Settings
 from vacgrasp_jax.wrench import GraspMatrix, grasp_matrix
 
 __all__ = [
+    "GACNN",
     "OBJECT_NAMES",
     "PATCH_SIZE",
     "Camera",
+    "CheckpointError",
     "ConfigError",
     "DatasetError",
     "DatasetWriter",
@@ -49,17 +61,23 @@ __all__ = [
     "Mesh",
     "MeshError",
     "MeshWarning",
+    "ModelConfig",
     "Observation",
     "PadContact",
     "PadLayout",
+    "Predictor",
     "QPSolution",
     "RenderSettings",
     "Settings",
     "SynthesisConfig",
+    "TrainConfig",
     "add_depth_noise",
+    "class_activation_map",
     "config_to_dict",
+    "create_model",
     "default_objects",
     "depth_to_points",
+    "describe",
     "empty_patch",
     "grasp_details",
     "grasp_matrix",
@@ -68,9 +86,11 @@ __all__ = [
     "load_config",
     "load_folder",
     "load_mesh",
+    "load_model",
     "look_at",
     "make_object",
     "mesh_from_arrays",
+    "model_config",
     "nsvr",
     "nsvr_class",
     "observe",
@@ -86,4 +106,5 @@ __all__ = [
     "solve_weights_reference",
     "synthesize",
     "to_trimesh",
+    "train",
 ]

@@ -520,6 +520,43 @@ def _cmd_synthesize(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    from vacgrasp_jax.checkpoint import CheckpointError
+    from vacgrasp_jax.config import ConfigError
+    from vacgrasp_jax.dataset import DatasetError
+    from vacgrasp_jax.experiment import load_experiment, run_experiment
+    from vacgrasp_jax.meshes import MeshError
+
+    try:
+        experiment = load_experiment(args.config, args.set)
+    except (ConfigError, OSError) as error:
+        raise CliError(str(error)) from None
+    out = _writable_dir(Path(args.out), "run folder")
+    try:
+        results = run_experiment(experiment, out, resume=not args.restart, progress=_progress)
+    except (CheckpointError, DatasetError, MeshError) as error:
+        raise CliError(str(error)) from None
+    summary = {
+        name: {
+            "step": r.step,
+            "best_val_mse": r.best_val_mse,
+            "best_step": r.best_step,
+            "last_val": r.last_val,
+        }
+        for name, r in results.items()
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        for name, r in summary.items():
+            val = r["last_val"] or {}
+            print(
+                f"{out / name}: {r['step']} steps, val MSE {val.get('val_mse', float('nan')):.4f}, "
+                f"mean |error| {val.get('val_mae', float('nan')):.4f}, R² {val.get('val_r2', float('nan')):.3f}"
+            )
+    return 0
+
+
 def _add_pose(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "mesh",
@@ -611,6 +648,22 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--quiet", action="store_true", help="no progress bar")
     synth.add_argument("--json", action="store_true", help="print the totals as JSON")
     synth.set_defaults(run=_cmd_synthesize)
+
+    train = commands.add_parser(
+        "train", help="train the GA-CNN and the CNN (from a dataset, or synthesising as it goes)"
+    )
+    train.add_argument(
+        "--config", required=True, help="training experiment TOML (see experiments/)"
+    )
+    train.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value"
+    )
+    train.add_argument(
+        "--out", required=True, help="run folder (resumed when it holds checkpoints)"
+    )
+    train.add_argument("--restart", action="store_true", help="do not resume; start over")
+    train.add_argument("--json", action="store_true", help="print the results as JSON")
+    train.set_defaults(run=_cmd_train)
     return parser
 
 

@@ -318,6 +318,55 @@ def _key_data(seed: int) -> np.ndarray:
     return np.random.SeedSequence(seed).generate_state(2, np.uint32)
 
 
+@functools.partial(jax.jit, static_argnames=("camera", "render", "size", "gripper"))
+def _observe_unit(
+    mesh, table, pose, eye, look, centers, approaches, rolls, key, *, camera, render, size, gripper
+):
+    """One unit: render its camera's image once, then each candidate's patch and visibility."""
+    h, w = size
+    key = jax.random.wrap_key_data(key)
+    obj = pose_mesh(mesh, pose)
+    triangles = jnp.concatenate([obj.triangles, table.triangles])
+    valid = jnp.concatenate([obj.valid, table.valid])
+    camera_pose = look_at(eye, look)
+    depth, overflow = render_depth(triangles, valid, camera_pose, camera, render)
+    noisy = add_depth_noise(depth, key, camera.noise)
+    # Zero margins so that every window lies inside the padded image.
+    padded = jnp.pad(noisy, ((h // 2, h // 2), (w // 2, w // 2)))
+    clean = jnp.pad(depth, ((h // 2, h // 2), (w // 2, w // 2)))
+    rotation, origin = camera_pose[:3, :3], camera_pose[:3, 3]
+
+    def one(args):
+        c, d, roll = args
+        local = rotation.T @ (c - origin)
+        z = jnp.maximum(local[2], 1e-6)
+        col = jnp.round(camera.cx + camera.fx * local[0] / z).astype(jnp.int32)
+        row = jnp.round(camera.cy + camera.fy * local[1] / z).astype(jnp.int32)
+        inside = (row >= 0) & (row < camera.height) & (col >= 0) & (col < camera.width)
+        row, col = jnp.clip(row, 0, camera.height - 1), jnp.clip(col, 0, camera.width - 1)
+        seen = clean[row + h // 2, col + w // 2]
+        visible = inside & (local[2] > 0) & (jnp.abs(seen - local[2]) <= _VISIBLE_TOL)
+        window = jax.lax.dynamic_slice(padded, (row, col), (h, w))
+        corner = jnp.stack([row - h // 2, col - w // 2])
+        points, mask = depth_to_points(window, camera_pose, camera, corner)
+        patch = patch_from_points(points, mask, c, frame_from_approach(d, roll), gripper)
+        return patch, visible
+
+    patches, visible = jax.lax.map(one, (centers, approaches, rolls), batch_size=16)
+    return patches, visible, camera_pose, overflow
+
+
+@functools.partial(jax.jit, static_argnames=("gripper", "settings"))
+def _label_unit(mesh, pose, centers, approaches, rolls, *, gripper, settings):
+    """One unit: the quality of each chosen grasp on the posed object."""
+    obj = pose_mesh(mesh, pose)
+    return jax.lax.map(
+        lambda g: _single(obj, g[0], g[1], g[2], gripper, settings),
+        (centers, approaches, rolls),
+        batch_size=settings.batch_size,
+    )
+
+
 class Synthesizer:
     """Computes the records of work units of one experiment; compiled functions are shared.
 
@@ -339,59 +388,13 @@ class Synthesizer:
         self.render = RenderSettings(max_blocks=_blocks(self.camera))
         self.table = _table()
         self.devices = jax.local_devices()
-        self._observe = jax.jit(self._observe_unit)
-        self._label = jax.jit(self._label_unit)
-
-    # Traced parts.
-
-    def _observe_unit(self, mesh, poses, eyes, looks, centers, approaches, rolls, keys):
-        """One unit: render its camera's image once, then each candidate's patch and visibility."""
-        gripper, camera = self.config.gripper, self.camera
-        h, w = self.size
-
-        def one_unit(pose, eye, look, centers, approaches, rolls, key):
-            key = jax.random.wrap_key_data(key)
-            obj = pose_mesh(mesh, pose)
-            triangles = jnp.concatenate([obj.triangles, self.table.triangles])
-            valid = jnp.concatenate([obj.valid, self.table.valid])
-            camera_pose = look_at(eye, look)
-            depth, overflow = render_depth(triangles, valid, camera_pose, camera, self.render)
-            noisy = add_depth_noise(depth, key, camera.noise)
-            # Zero margins so that every window lies inside the padded image.
-            padded = jnp.pad(noisy, ((h // 2, h // 2), (w // 2, w // 2)))
-            clean = jnp.pad(depth, ((h // 2, h // 2), (w // 2, w // 2)))
-            rotation, origin = camera_pose[:3, :3], camera_pose[:3, 3]
-
-            def one(args):
-                c, d, roll = args
-                local = rotation.T @ (c - origin)
-                z = jnp.maximum(local[2], 1e-6)
-                col = jnp.round(camera.cx + camera.fx * local[0] / z).astype(jnp.int32)
-                row = jnp.round(camera.cy + camera.fy * local[1] / z).astype(jnp.int32)
-                inside = (row >= 0) & (row < camera.height) & (col >= 0) & (col < camera.width)
-                row, col = jnp.clip(row, 0, camera.height - 1), jnp.clip(col, 0, camera.width - 1)
-                seen = clean[row + h // 2, col + w // 2]
-                visible = inside & (local[2] > 0) & (jnp.abs(seen - local[2]) <= _VISIBLE_TOL)
-                window = jax.lax.dynamic_slice(padded, (row, col), (h, w))
-                corner = jnp.stack([row - h // 2, col - w // 2])
-                points, mask = depth_to_points(window, camera_pose, camera, corner)
-                patch = patch_from_points(points, mask, c, frame_from_approach(d, roll), gripper)
-                return patch, visible
-
-            patches, visible = jax.lax.map(one, (centers, approaches, rolls), batch_size=16)
-            return patches, visible, camera_pose, overflow
-
-        return one_unit(poses, eyes, looks, centers, approaches, rolls, keys)
-
-    def _label_unit(self, mesh, poses, centers, approaches, rolls):
-        """One unit: the quality of each chosen grasp on the posed object."""
-        gripper, settings = self.config.gripper, self.config.settings
-
-        obj = pose_mesh(mesh, poses)
-        return jax.lax.map(
-            lambda g: _single(obj, g[0], g[1], g[2], gripper, settings),
-            (centers, approaches, rolls),
-            batch_size=settings.batch_size,
+        # Compiled once per (camera, window, gripper, settings, face bucket), shared by instances.
+        self._observe = functools.partial(
+            _observe_unit, camera=self.camera, render=self.render, size=self.size,
+            gripper=config.gripper,
+        )  # fmt: skip
+        self._label = functools.partial(
+            _label_unit, gripper=config.gripper, settings=config.settings
         )
 
     # Host side.
@@ -429,7 +432,7 @@ class Synthesizer:
             mesh = put(self.meshes[object_id])
             pose = put(draw["object_pose"])
             observed = self._observe(  # dispatched asynchronously: the devices run concurrently
-                mesh, pose, put(draw["eye"]), put(draw["look"]), put(draw["center"]),
+                mesh, put(self.table), pose, put(draw["eye"]), put(draw["look"]), put(draw["center"]),
                 put(draw["approach"]), put(draw["roll"]), put(_key_data(unit.seed)),
             )  # fmt: skip
             placed.append((put, mesh, pose, observed))

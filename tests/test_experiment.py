@@ -1,0 +1,54 @@
+"""Training experiments: synthesise-and-train in one process, deterministic data streams."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vacgrasp_jax.checkpoint import load_model
+from vacgrasp_jax.config import ConfigError, config_from_dict
+from vacgrasp_jax.experiment import TrainExperiment, _SynthesisStream, run_experiment
+
+EXPERIMENT = {
+    "seed": 5,
+    "networks": ["gacnn"],
+    "objects": {"names": ["box", "can", "cup"]},
+    "split": {"test_objects": ["cup"]},
+    "data": {"source": "synthesize", "val_units": 1},
+    "train": {"preset": "tiny", "batch_size": 8, "steps": 3, "eval_every": 3, "checkpoint_every": 3, "log_every": 1},
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def experiment() -> TrainExperiment:
+    return config_from_dict(EXPERIMENT, schema=TrainExperiment)
+
+
+def test_stream_is_a_function_of_the_step(experiment):
+    stream = _SynthesisStream(experiment)
+    assert [stream.names[i] for i in stream.train_ids] == ["box", "can"]
+    assert [stream.names[i] for i in stream.test_ids] == ["cup"]
+    batches = stream.make_batches(0)
+    first = [next(batches) for _ in range(3)]
+    batches.close()
+    resumed = stream.make_batches(2)
+    third = next(resumed)
+    resumed.close()
+    assert np.array_equal(third[0], first[2][0]) and np.array_equal(third[1], first[2][1])
+    assert first[0][0].shape == (8, 3, 24, 24) and not np.array_equal(first[0][1], first[1][1])
+    # Training batches never reuse the seed of a dataset unit (chunk ids are offset).
+    assert stream.unit(0, stream.train_ids, "train").chunk >= 1 << 31
+
+
+def test_synthesise_and_train_in_one_process(experiment, tmp_path):
+    results = run_experiment(experiment, tmp_path / "run", progress=None)
+    assert results["gacnn"].step == 3 and results["gacnn"].last_val is not None
+    assert (tmp_path / "run" / "experiment.json").is_file()
+    predictor = load_model(tmp_path / "run" / "gacnn", which="latest")
+    q = predictor.predict(np.zeros((4, 3, 24, 24), np.float32))
+    assert q.shape == (4,) and np.all((np.asarray(q) > 0) & (np.asarray(q) < 1))
+
+
+def test_unknown_network_is_a_config_error():
+    with pytest.raises(ConfigError, match="networks"):
+        config_from_dict({**EXPERIMENT, "networks": ["resnet"]}, schema=TrainExperiment)
