@@ -52,3 +52,13 @@ def test_synthesise_and_train_in_one_process(experiment, tmp_path):
 def test_unknown_network_is_a_config_error():
     with pytest.raises(ConfigError, match="networks"):
         config_from_dict({**EXPERIMENT, "networks": ["resnet"]}, schema=TrainExperiment)
+
+
+def test_cli_models_prints_counts(capsys):
+    from vacgrasp_jax.cli import main
+
+    assert main(["models", "compact"]) == 0
+    out = capsys.readouterr().out
+    assert "3,226,188" in out and "CNN" in out and "layers 125" in out
+    assert main(["models", "huge"]) == 2
+    assert "unknown model preset 'huge'" in capsys.readouterr().err

@@ -557,6 +557,46 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_models(args: argparse.Namespace) -> int:
+    from vacgrasp_jax.models import PRESETS, describe
+
+    for name in args.presets or sorted(PRESETS):
+        if name not in PRESETS:
+            raise CliError(f"unknown model preset {name!r}; known: {', '.join(sorted(PRESETS))}")
+        describe(PRESETS[name])
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from vacgrasp_jax.checkpoint import CheckpointError
+    from vacgrasp_jax.dataset import DatasetError
+    from vacgrasp_jax.evaluate import evaluate_runs
+
+    runs = {}
+    for item in args.run:
+        name, sep, folder = item.partition("=")
+        if not sep or not name or not folder:
+            raise CliError(f"--run {item!r}: expected NAME=RUN_FOLDER")
+        runs[name] = folder
+    try:
+        noise = tuple(float(x) for x in args.noise.split(","))
+        batches = tuple(int(x) for x in args.latency_batches.split(","))
+    except ValueError:
+        raise CliError("--noise and --latency-batches take comma-separated numbers") from None
+    out = _writable_dir(Path(args.out), "report folder")
+    try:
+        report = evaluate_runs(
+            runs, args.data, out, noise_levels=noise,
+            max_grasps=None if args.max_grasps <= 0 else args.max_grasps,
+            map_object=args.map_object, map_grid=args.map_grid, latency_batches=batches,
+            which=args.which, seed=args.seed,
+        )  # fmt: skip
+    except (CheckpointError, DatasetError) as error:
+        raise CliError(str(error)) from None
+    print(json.dumps(report["summary"], indent=2, default=float))
+    return 0
+
+
 def _add_pose(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "mesh",
@@ -664,6 +704,33 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--restart", action="store_true", help="do not resume; start over")
     train.add_argument("--json", action="store_true", help="print the results as JSON")
     train.set_defaults(run=_cmd_train)
+
+    models = commands.add_parser(
+        "models", help="parameter and layer counts of the GA-CNN and CNN presets"
+    )
+    models.add_argument("presets", nargs="*", help="presets to describe (default: all)")
+    models.set_defaults(run=_cmd_models)
+
+    ev = commands.add_parser(
+        "evaluate", help="evaluate trained networks on a dataset's held-out objects (report folder)"
+    )
+    ev.add_argument(
+        "--run",
+        action="append",
+        required=True,
+        metavar="NAME=FOLDER",
+        help="a trained network's run folder (repeatable)",
+    )
+    ev.add_argument("--data", required=True, help="dataset folder (its test split is used)")
+    ev.add_argument("--out", required=True, help="report folder (JSON + PNG)")
+    ev.add_argument("--noise", default="0.002,0.004,0.008", help="camera noise levels σ_C [m]")
+    ev.add_argument("--max-grasps", type=int, default=2400, help="test grasps used (0: all)")
+    ev.add_argument("--map-object", default=None, help="object of the 2-D quality map")
+    ev.add_argument("--map-grid", type=_positive_int, default=32, help="quality-map grid size")
+    ev.add_argument("--latency-batches", default="1,256,4096", help="batch sizes timed")
+    ev.add_argument("--which", choices=("best", "latest"), default="best", help="checkpoint")
+    ev.add_argument("--seed", type=int, default=0, help="seed of the map's camera noise")
+    ev.set_defaults(run=_cmd_evaluate)
     return parser
 
 
