@@ -62,3 +62,13 @@ def test_cli_models_prints_counts(capsys):
     assert "3,226,188" in out and "CNN" in out and "layers 125" in out
     assert main(["models", "huge"]) == 2
     assert "unknown model preset 'huge'" in capsys.readouterr().err
+
+
+def test_cli_evaluate_rejects_bad_runs(capsys, tmp_path):
+    from vacgrasp_jax.cli import main
+
+    assert main(["evaluate", "--run", "nofolder", "--data", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
+    assert "expected NAME=RUN_FOLDER" in capsys.readouterr().err
+    code = main(["evaluate", "--run", f"a={tmp_path / 'missing'}", "--data", str(tmp_path), "--out", str(tmp_path / "r")])  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and err[0].startswith("vacgrasp: error:"), err

@@ -573,7 +573,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from vacgrasp_jax.evaluate import evaluate_runs
 
     runs = {}
-    for item in args.run:
+    for item in args.runs:
         name, sep, folder = item.partition("=")
         if not sep or not name or not folder:
             raise CliError(f"--run {item!r}: expected NAME=RUN_FOLDER")
@@ -716,6 +716,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument(
         "--run",
+        dest="runs",
         action="append",
         required=True,
         metavar="NAME=FOLDER",
