@@ -231,3 +231,12 @@ def test_shipped_experiments_load():
         assert cfg.grasps.count >= 1
     paper = load_config(REPO / "experiments" / "paper.toml")
     assert paper.grasps.count >= 100_000
+
+
+def test_table_can_be_left_out_of_the_scene():
+    from vacgrasp_jax.synthesis import Synthesizer, load_objects
+
+    for table, faces in ((True, 2), (False, 0)):
+        cfg = config_from_dict({"objects": {"names": ["box"]}, "scene": {"table": table}})
+        meshes, _ = load_objects(cfg)
+        assert int(Synthesizer(cfg, meshes).table.valid.sum()) == faces

@@ -386,7 +386,9 @@ class Synthesizer:
         self.camera = _camera(config)
         self.size = _window(config)
         self.render = RenderSettings(max_blocks=_blocks(self.camera))
-        self.table = _table()
+        table = _table()
+        # Without `scene.table` the table's faces are masked out: same shapes, same programs.
+        self.table = table if config.scene.table else table.replace(valid=table.valid & False)
         self.devices = jax.local_devices()
         # Compiled once per (camera, window, gripper, settings, face bucket), shared by instances.
         self._observe = functools.partial(
