@@ -15,9 +15,11 @@ complete, so a run killed mid-save leaves the previous checkpoint as the latest.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
+import logging
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -143,6 +145,23 @@ def _check_stored_shapes(manager, step: int, name: str, target: Any, where: Path
             )
 
 
+class _DropReadOnlyNotice(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "Given directory is read only" not in record.getMessage()
+
+
+@contextlib.contextmanager
+def _quiet_read_only():
+    """Orbax logs a warning for every manager opened read-only, as `load_model` does on purpose."""
+    log = logging.getLogger("absl")
+    notice = _DropReadOnlyNotice()
+    log.addFilter(notice)
+    try:
+        yield
+    finally:
+        log.removeFilter(notice)
+
+
 class RunCheckpoints:
     """The two Orbax `CheckpointManager`s of a run (`latest/`, `best/`) and its config files."""
 
@@ -155,14 +174,15 @@ class RunCheckpoints:
         else:
             options = [dict(max_to_keep=keep), dict(max_to_keep=1)]
         try:
-            self.latest, self.best = (
-                ocp.CheckpointManager(
-                    self.root / name,
-                    options=ocp.CheckpointManagerOptions(**option),
-                    item_handlers=_item_handlers(),
+            with _quiet_read_only():
+                self.latest, self.best = (
+                    ocp.CheckpointManager(
+                        self.root / name,
+                        options=ocp.CheckpointManagerOptions(**option),
+                        item_handlers=_item_handlers(),
+                    )
+                    for name, option in zip(("latest", "best"), options)
                 )
-                for name, option in zip(("latest", "best"), options)
-            )
         except Exception as error:  # noqa: BLE001 (Orbax raises many kinds)
             raise CheckpointError(f"{self.root}: cannot open ({_one_line(error)})") from None
 
