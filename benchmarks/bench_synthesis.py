@@ -26,6 +26,7 @@ from vacgrasp_jax.synthesis import (
     Synthesizer,
     _first_visible,
     _key_data,
+    _records,
     _sample_unit,
     load_objects,
     plan_units,
@@ -87,15 +88,7 @@ def main() -> None:
                 synth._label(mesh, draw["object_pose"], *(draw[k][pick] for k in ("center", "approach", "roll")))
             )  # fmt: skip
             t3 = time.perf_counter()
-            n = unit.size
-            records = {
-                "patch": np.asarray(patches)[pick], "q": np.asarray(result.q), "feasible": np.asarray(result.feasible),
-                "pressure": np.asarray(result.pressure), "object_id": np.full(n, unit.object_id, np.int32),
-                "scale": np.full(n, draw["scale"], np.float32), "object_pose": np.broadcast_to(draw["object_pose"], (n, 4, 4)),
-                "camera_pose": np.broadcast_to(np.asarray(camera_pose), (n, 4, 4)), "center": draw["center"][pick],
-                "approach": draw["approach"][pick], "roll": draw["roll"][pick],
-                "seed": np.full(n, unit.seed, np.uint64), "index": np.arange(n, dtype=np.int32),
-            }  # fmt: skip
+            records = _records(unit, draw, pick[: unit.size], patches, camera_pose, result)
             writer.write_unit(unit.unit_id, unit.split, records)
             t4 = time.perf_counter()
             for key, dt in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):

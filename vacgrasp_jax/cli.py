@@ -506,7 +506,7 @@ def _cmd_synthesize(args: argparse.Namespace) -> int:
         raise CliError(f"{out}: cannot write: {error.strerror}") from None
     except ImportError as error:
         raise CliError(str(error)) from None
-    rate = totals["computed_units"] and totals["grasps"] / max(totals["seconds"], 1e-9)
+    rate = totals["computed_grasps"] / max(totals["seconds"], 1e-9)
     summary = {k: totals[k] for k in ("grasps", "kept", "discarded", "bytes", "seconds")}
     summary["stats"] = totals["stats"]
     if args.json:
@@ -515,7 +515,7 @@ def _cmd_synthesize(args: argparse.Namespace) -> int:
         print(
             f"{out}: {totals['grasps']} grasps ({totals['kept']} with q > {config.grasps.q_min}, "
             f"{totals['discarded']} discarded), {totals['bytes'] / 1e6:.1f} MB, "
-            f"{totals['seconds']:.1f} s this run ({rate:.0f} grasps/s overall)"
+            f"{totals['computed_grasps']} computed in {totals['seconds']:.1f} s ({rate:.0f} grasps/s)"
         )
     return 0
 

@@ -38,7 +38,7 @@ import math
 import sys
 import time
 import warnings
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -451,21 +451,7 @@ class Synthesizer:
             patches, visible, camera_pose, overflow = (np.asarray(x) for x in observed)
             n = unit.size
             pick = pick[:n]
-            records = {
-                "patch": patches[pick],
-                "q": np.asarray(result.q)[:n],
-                "feasible": np.asarray(result.feasible)[:n],
-                "pressure": np.asarray(result.pressure)[:n],
-                "object_id": np.full(n, unit.object_id, np.int32),
-                "scale": np.full(n, draw["scale"], np.float32),
-                "object_pose": np.broadcast_to(draw["object_pose"], (n, 4, 4)),
-                "camera_pose": np.broadcast_to(camera_pose, (n, 4, 4)),
-                "center": draw["center"][pick],
-                "approach": draw["approach"][pick],
-                "roll": draw["roll"][pick],
-                "seed": np.full(n, unit.seed, np.uint64),
-                "index": np.arange(n, dtype=np.int32),
-            }
+            records = _records(unit, draw, pick, patches, camera_pose, result)
             stats = {
                 "occluded": int(np.sum(~visible[pick])),
                 "render_overflow": int(overflow),
@@ -473,6 +459,29 @@ class Synthesizer:
             }
             out.append((records, stats))
         return out
+
+
+def _records(
+    unit: Unit, draw: dict[str, np.ndarray], pick: np.ndarray, patches, camera_pose, result
+) -> dict[str, np.ndarray]:
+    """The shard records of a unit: its chosen candidates `pick` (indices into the draws and the
+    candidates' patches) and their quality `result` (first `unit.size` grasps)."""
+    n = unit.size
+    return {
+        "patch": np.asarray(patches)[pick],
+        "q": np.asarray(result.q)[:n],
+        "feasible": np.asarray(result.feasible)[:n],
+        "pressure": np.asarray(result.pressure)[:n],
+        "object_id": np.full(n, unit.object_id, np.int32),
+        "scale": np.full(n, draw["scale"], np.float32),
+        "object_pose": np.broadcast_to(draw["object_pose"], (n, 4, 4)),
+        "camera_pose": np.broadcast_to(np.asarray(camera_pose), (n, 4, 4)),
+        "center": draw["center"][pick],
+        "approach": draw["approach"][pick],
+        "roll": draw["roll"][pick],
+        "seed": np.full(n, unit.seed, np.uint64),
+        "index": np.arange(n, dtype=np.int32),
+    }
 
 
 def _blocks(camera: Camera) -> int:
@@ -511,8 +520,6 @@ def synthesize(
     backend: str = "local",
     workers: int = 2,
     quiet: bool = False,
-    max_units: int | None = None,
-    on_unit: Callable[[Unit, dict[str, int]], None] | None = None,
 ) -> dict[str, Any]:
     """Synthesise (or resume) the dataset of `config` into `out_dir`.
 
@@ -523,11 +530,9 @@ def synthesize(
         else a local one with `workers` CPUs).
       workers: Ray worker processes (backend "ray").
       quiet: no progress bar.
-      max_units: stop after computing this many units (the dataset stays resumable); for tests.
-      on_unit: called after each unit is written, with the unit and its stats.
     Returns:
-      the manifest totals plus "stats" (occluded contact points, render and culling overflows)
-      and "seconds".
+      the manifest totals plus "stats" (occluded contact points, render and culling overflows),
+      "seconds" and "computed_grasps" of this run (a resumed run computes only what is missing).
     """
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
@@ -542,11 +547,10 @@ def synthesize(
             writer.skip(file, error)
         done = writer.done_units()
         todo = [u for u in units if u.unit_id not in done]
-        if max_units is not None:
-            todo = todo[:max_units]
         stats = {"occluded": 0, "render_overflow": 0, "quality_overflow": 0}
+        computed = sum(u.size for u in todo)
         total = sum(u.size for u in units)
-        bar = _progress(total, total - sum(u.size for u in units if u.unit_id not in done), quiet)
+        bar = _progress(total, total - computed, quiet)
         start = time.perf_counter()
 
         def store(unit: Unit, records: dict[str, np.ndarray], unit_stats: dict[str, int]) -> None:
@@ -559,8 +563,6 @@ def synthesize(
             for key, value in unit_stats.items():
                 stats[key] += value
             bar.update(unit.size)
-            if on_unit is not None:
-                on_unit(unit, unit_stats)
 
         if backend == "local":
             synth = Synthesizer(config, meshes)
@@ -580,7 +582,7 @@ def synthesize(
             totals = writer.finish(expected_units=[u.unit_id for u in units])
         else:
             totals = writer.manifest()["totals"]
-    return {**totals, "stats": stats, "seconds": seconds, "computed_units": len(todo)}
+    return {**totals, "stats": stats, "seconds": seconds, "computed_grasps": computed}
 
 
 def _by_object(units: Iterable[Unit]) -> list[list[Unit]]:
