@@ -31,6 +31,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
 
+from vacgrasp_jax.dataset import atomic_write_bytes
 from vacgrasp_jax.models import ModelConfig, abstract_model
 
 CHECKPOINTS = "checkpoints"
@@ -55,9 +56,7 @@ def checkpoint_root(path: str | Path) -> Path:
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-    tmp.replace(path)
+    atomic_write_bytes(path, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
 
 
 def _read_json(path: Path) -> dict[str, Any]:

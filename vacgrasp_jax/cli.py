@@ -11,7 +11,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 import warnings
 import zlib
@@ -145,16 +144,12 @@ def _resolve_mesh(spec: str, units: str):
 
 def _writable_dir(path: Path, what: str) -> Path:
     """Create `path` (and parents) if needed and check that files can be written in it."""
-    if path.exists() and not path.is_dir():
-        raise CliError(f"{what} {path}: exists and is not a folder")
+    from vacgrasp_jax.dataset import DatasetError, writable_folder
+
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        # os.access is unreliable (root, ACLs, read-only mounts): try to write for real.
-        with tempfile.TemporaryFile(dir=path):
-            pass
-    except OSError as error:
-        raise CliError(f"{what} {path}: not writable ({error.strerror or error})") from None
-    return path
+        return writable_folder(path)
+    except DatasetError as error:
+        raise CliError(f"{what} {error}") from None
 
 
 def _writable_file(path: Path, what: str) -> Path:

@@ -112,6 +112,7 @@ __all__ = [
     "estimate_dataset_bytes",
     "open_dataset",
     "shard_overhead_bytes",
+    "writable_folder",
 ]
 
 FORMAT = "vacgrasp-grasp-dataset"
@@ -376,6 +377,25 @@ def _fsync_dir(path: Path) -> None:
             os.close(fd)
 
 
+def writable_folder(path: str | Path) -> Path:
+    """Create the folder `path` (and parents) if needed and check that files can be written in it.
+
+    Raises:
+      DatasetError: `path` is a file, or the folder cannot be created or written.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise DatasetError(f"{path}: exists and is not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        # os.access is unreliable (root, ACLs, read-only mounts): try to write for real.
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as error:
+        raise DatasetError(f"{path}: not writable ({error.strerror or error})") from None
+    return path
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """Write `data` to `path` so that readers (and a crash) see the old file or the new, never a part.
 
@@ -591,16 +611,7 @@ class DatasetWriter:
     # --- opening -------------------------------------------------------------------------------
 
     def _open_folder(self) -> None:
-        path = self.path
-        if path.exists() and not path.is_dir():
-            raise DatasetError(f"{path}: exists and is not a folder")
-        try:
-            path.mkdir(parents=True, exist_ok=True)
-            # os.access is unreliable (root, ACLs, read-only mounts): try to write for real.
-            with tempfile.TemporaryFile(dir=path):
-                pass
-        except OSError as error:
-            raise DatasetError(f"{path}: not writable ({error.strerror or error})") from None
+        path = writable_folder(self.path)
         if fcntl is not None:
             fd = os.open(path, os.O_RDONLY)
             try:
