@@ -4,13 +4,20 @@ For one grasp, in the gripper frame (GCS: origin at the contact point, +z the ap
 
 1. Culling. Faces come in spatially compact clusters of 16 (see `meshes`). Clusters whose bounding
    sphere meets the pad's cylinder (radius r_G, z in [−H, H]) are kept, up to
-   `Settings.max_clusters`; per spoke, their faces whose bounding circle meets the spoke's segment
-   are kept, up to `Settings.max_spoke_candidates`, and only those are ray cast. The cost per grasp
-   is set by these counts, not by the mesh size. Dropping a cluster sets `overflow`.
+   `Settings.max_clusters`, and their faces are moved into GCS. Only faces turned towards the rays
+   can be a first hit: meshes are taken as wound outwards (`meshes` turns closed inside-out meshes
+   around), so faces turned away or seen edge-on are dropped.
 2. Surface profile. Rays along +z from z = −H, every `profile_step` along each spoke, give the height
-   profile h(r) of the first surface hit (only hits with z ≤ H count). Meshes are taken as wound
-   outwards (`meshes` turns closed inside-out meshes around), so only faces turned towards the
-   rays are cast against.
+   profile h(r) of the first surface hit (only hits with z ≤ H count). The rays are not tested
+   against faces one by one: each face lists the spokes it crosses (from its vertices' angles), each
+   (face, spoke) crossing lists the profile samples inside the face (the spoke's segment clipped by
+   the face's three edges), and each (face, sample) pair gets the exact vertical ray–triangle test
+   of `geometry.vertical_ray_heights`; the lowest hit per sample is kept (a scatter-min). Work is
+   set by the faces under the pad (about one pair per sample), not by the mesh size, and the lists
+   are conservative: a sample the exact test accepts is always listed. The lists have static sizes
+   (`Settings.max_crossings`, `max_samples`); a grasp that overflows one of them is recomputed with
+   every limit `Settings.fallback_factor` times larger, and `overflow` is set only when that
+   overflows too.
 3. The band (2) is anchored at the pad centre: the gripper moves along the approach until the pad
    centre touches the surface at height h₀ (h₀ = 0 when the contact point lies on the surface), and a
    pad point reaches the surface only where |h − h₀| ≤ H. Contact along a spoke ends, for the rest
@@ -22,109 +29,276 @@ For one grasp, in the gripper frame (GCS: origin at the contact point, +z the ap
    whose arc length lies beyond the profile's contact part is out of contact.
 
 Everything has static shapes; masks mark what is out of contact, so the function vmaps over grasps
-and is differentiable in the pose wherever the contact set does not change.
+and is differentiable in the pose wherever the contact set does not change (the lists are integer
+bookkeeping; heights flow from the face vertices through the scatter-min).
+
+Written for XLA CPU. The profile kernel is batched by hand over a leading grasp axis, with every
+gather and scatter on flat 1-D arrays: under `vmap` they became (n, 1, 1)-shaped loops that XLA
+would not vectorise, and the costly arithmetic fused into them ran there, several times slower.
+Gathers read the mesh itself and move the faces afterwards, never an array computed in the same
+program (which XLA fuses into the gather). Frame transforms are written out elementwise: as
+(n, 3) × (3, 3) products they were ~50× slower.
 """
 
 from __future__ import annotations
+
+import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vacgrasp_jax.geometry import frame_from_approach, vertical_ray_heights
+from vacgrasp_jax.geometry import NO_HIT, frame_from_approach
+from vacgrasp_jax.meshes import CLUSTER_SIZE
 from vacgrasp_jax.pad import pad_layout
 from vacgrasp_jax.types import Gripper, Mesh, PadContact, Settings
 
+# atan on [0, 1] as an odd polynomial (least-squares minimax fit, max error 1.2e-5 rad): spoke lists
+# only need angles to within their margin, and XLA CPU's arctan2 is a scalar library call.
+_ATAN_COEFFS = (
+    0.9998664179451101,
+    -0.3303062541276196,
+    0.18016557644729003,
+    -0.08516600391225276,
+    0.02084995419223511,
+)
+# Angular margin of a face's spoke list [rad]: well above the atan error and round-off.
+_ANGLE_MARGIN = 1e-3
 
-def _first_indices(
-    mask: jax.Array, size: int, block: int = 16
-) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Indices of the first `size` True entries of `mask` (n,), their validity, and whether any
-    were dropped.
 
-    A binary search in running counts of blocks, then a count within the found block: no scatter
-    (`jnp.nonzero(size=…)` scatters) and no running count over all n entries, which on CPU were
-    the costly parts (3× and 2.5× slower here).
+def _rows(x: jax.Array, idx: jax.Array) -> jax.Array:
+    """Per-grasp gather: x (B, n, …), idx (B, k) → (B, k, …), as one flat gather."""
+    b, n = x.shape[:2]
+    return x.reshape(b * n, *x.shape[2:])[idx + n * jnp.arange(b, dtype=idx.dtype)[:, None]]
+
+
+def _first_indices(mask: jax.Array, size: int, block: int = 16):
+    """Per grasp, the indices of the first `size` True entries of `mask` (B, n), their validity,
+    and whether any were dropped.
+
+    Running counts of blocks of 16, then the k-th entry's block by counting blocks whose running
+    count falls short of k, then its place inside the block: no scatter, no per-entry running count.
     """
-    n = mask.shape[0]
+    b, n = mask.shape
     if n % block:
         block = 1
-    blocks = mask.reshape(n // block, block).astype(jnp.int32)
-    counts = jnp.sum(blocks, axis=1)
-    running = jnp.cumsum(counts)
+    blocks = mask.reshape(b, n // block, block).astype(jnp.int32)
+    counts = jnp.sum(blocks, axis=2)
+    running = jnp.cumsum(counts, axis=1)
     k = jnp.arange(1, size + 1, dtype=jnp.int32)
-    b = jnp.minimum(jnp.searchsorted(running, k, side="left"), n // block - 1)
-    rank = k - (running[b] - counts[b])  # the k-th True is the rank-th of its block
-    offset = jnp.sum(jnp.cumsum(blocks[b], axis=1) < rank[:, None], axis=1)
-    total = running[-1]
-    return jnp.minimum(b * block + offset, n - 1), jnp.arange(size) < total, total > size
+    which = jnp.minimum(jnp.sum(running[:, None, :] < k[None, :, None], axis=2), n // block - 1)
+    rank = k - (_rows(running, which) - _rows(counts, which))  # k-th True is rank-th of its block
+    inside = jnp.cumsum(_rows(blocks, which), axis=2) < rank[..., None]
+    total = running[:, -1]
+    idx = jnp.minimum(which * block + jnp.sum(inside, axis=2), n - 1)
+    return idx, k[None] <= total[:, None], total > size
 
 
-def cull_candidates(
-    mesh: Mesh, center: jax.Array, frame: jax.Array, gripper: Gripper, settings: Settings
-) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Faces of the clusters near the pad, in GCS.
+def _expand(counts: jax.Array, payload: jax.Array, payload_bits: int, size: int):
+    """Per grasp, lay items with `counts` (B, n) out in `size` slots, item after item.
 
-    Returns the faces of the kept clusters (n, 3, 3) and their validity (n,), n = 16 `max_clusters`,
-    and whether clusters were dropped.
+    Returns each slot's item, that item's `payload` (B, n) (ints below 2**payload_bits), the slot's
+    rank within its item, the slots' validity, and whether some did not fit (B,). Each item with
+    a count writes (item, payload) into its first slot (a scatter-max) and a running max fills the
+    rest: cheaper on CPU than a binary search per slot, and the payload rides along.
     """
-    local = (mesh.cluster_centers - center) @ frame.T
+    b, n = counts.shape
+    if n >= 2 ** (31 - payload_bits):
+        raise ValueError(f"projection: {n} items do not fit beside {payload_bits} payload bits")
+    ends = jnp.cumsum(counts, axis=1)
+    starts = ends - counts
+    keys = (jnp.arange(n, dtype=jnp.int32) << payload_bits) | payload.astype(jnp.int32)
+    rows = size * jnp.arange(b, dtype=jnp.int32)[:, None]
+    first = jnp.where((counts > 0) & (starts < size), starts + rows, b * size)
+    packed = jnp.zeros(b * size, jnp.int32).at[first.reshape(-1)].max(keys.reshape(-1), mode="drop")
+    packed = jax.lax.cummax(packed.reshape(b, size), axis=1)
+    item = packed >> payload_bits
+    rank = jnp.arange(size, dtype=jnp.int32) - _rows(starts, item)
+    total = ends[:, -1:]
+    valid = jnp.arange(size) < total
+    return item, packed & ((1 << payload_bits) - 1), rank, valid, total[:, 0] > size
+
+
+def _atan2(y: jax.Array, x: jax.Array) -> jax.Array:
+    """arctan2 to within 1.2e-5 rad, from `_ATAN_COEFFS` (elementwise, vectorises on CPU)."""
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    t = jnp.minimum(ax, ay) / jnp.maximum(jnp.maximum(ax, ay), 1e-30)
+    t2 = t * t
+    poly = _ATAN_COEFFS[-1]
+    for coeff in _ATAN_COEFFS[-2::-1]:
+        poly = poly * t2 + coeff
+    angle = poly * t
+    angle = jnp.where(ay > ax, 0.5 * math.pi - angle, angle)
+    angle = jnp.where(x < 0, math.pi - angle, angle)
+    return jnp.where(y < 0, -angle, angle)
+
+
+def _cross2(ux, uy, vx, vy):
+    return ux * vy - uy * vx
+
+
+def _to_gcs(centers: jax.Array, frames: jax.Array, x, y, z) -> tuple[jax.Array, ...]:
+    """WCS coordinates (B, n) → GCS of each grasp (centres (B, 3), frames (B, 3, 3))."""
+    x = x - centers[:, 0:1]
+    y = y - centers[:, 1:2]
+    z = z - centers[:, 2:3]
+    f = frames[:, :, :, None]
+    return tuple(f[:, i, 0] * x + f[:, i, 1] * y + f[:, i, 2] * z for i in range(3))
+
+
+def _faces_in_gcs(mesh: Mesh, ids: jax.Array, centers: jax.Array, frames: jax.Array):
+    """The nine GCS vertex coordinates (a_x, a_y, a_z, b_x, …, c_z), each (B, k), of faces
+    `ids` (B, k): gathered from the mesh itself, then moved."""
+    rows = mesh.triangles.reshape(-1, 9)[ids]
+    coords = ()
+    for v in range(3):
+        coords += _to_gcs(centers, frames, *(rows[..., 3 * v + i] for i in range(3)))
+    return coords
+
+
+def cull_faces(
+    mesh: Mesh, centers: jax.Array, frames: jax.Array, gripper: Gripper, max_clusters: int
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The faces of the clusters near each pad.
+
+    Returns their indices in `mesh` (B, n) with n = 16 `max_clusters`, their validity (B, n), and
+    whether clusters were dropped (B,).
+    """
+    spheres = jnp.broadcast_to(
+        mesh.cluster_centers.T[:, None], (3, centers.shape[0], len(mesh.cluster_radii))
+    )
+    x, y, z = _to_gcs(centers, frames, *spheres)
     radii = mesh.cluster_radii
-    reach = gripper.pad_radius + radii
     near = (
         (radii >= 0)
-        & (jnp.sum(local[:, :2] ** 2, axis=1) <= reach**2)
-        & (local[:, 2] - radii <= gripper.band_height)
-        & (local[:, 2] + radii >= -gripper.band_height)
+        & (x**2 + y**2 <= (gripper.pad_radius + radii) ** 2)
+        & (jnp.abs(z) <= gripper.band_height + radii)
     )
-    n_clusters = mesh.cluster_centers.shape[0]
-    idx, ok, overflow = _first_indices(near, min(settings.max_clusters, n_clusters))
-    size = mesh.n_faces // n_clusters
-    triangles = mesh.triangles.reshape(n_clusters, size, 3, 3)[idx]
-    triangles = (triangles - center) @ frame.T
-    valid = mesh.valid.reshape(n_clusters, size)[idx] & ok[:, None]
-    return triangles.reshape(-1, 3, 3), valid.reshape(-1), overflow
+    n_clusters = radii.shape[0]
+    idx, ok, overflow = _first_indices(near, min(max_clusters, n_clusters))
+    ids = (idx[..., None] * CLUSTER_SIZE + jnp.arange(CLUSTER_SIZE, dtype=idx.dtype)).reshape(
+        idx.shape[0], -1
+    )
+    valid = (mesh.valid[ids.reshape(idx.shape + (CLUSTER_SIZE,))] & ok[..., None]).reshape(
+        ids.shape
+    )
+    return ids, valid, overflow
 
 
 def surface_profiles(
-    triangles: jax.Array, valid: jax.Array, gripper: Gripper, settings: Settings
+    mesh: Mesh,
+    centers: jax.Array,
+    frames: jax.Array,
+    gripper: Gripper,
+    settings: Settings,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Heights (n_spokes, n_profile) of the first hits along each spoke, hit flags, overflow.
-
-    Args:
-      triangles: (n, 3, 3) candidate faces in GCS [m]; valid: (n,) bool.
-    """
+    """Heights (B, n_spokes, n_profile) of the first hits along each spoke, hit flags, and
+    overflow (B,), for grasps at `centers` (B, 3) with `frames` (B, 3, 3) (rows: GCS axes)."""
     layout = pad_layout(gripper)
-    directions = jnp.asarray(
-        np.stack([np.cos(layout.spoke_angles), np.sin(layout.spoke_angles)], 1)
+    n_spokes, n_profile = layout.n_spokes, len(layout.profile_radii)
+    h, r_g = gripper.band_height, gripper.pad_radius
+    step = float(layout.profile_radii[1] - layout.profile_radii[0])
+    dtype = mesh.triangles.dtype
+    cos = jnp.asarray(np.cos(layout.spoke_angles), dtype)
+    sin = jnp.asarray(np.sin(layout.spoke_angles), dtype)
+    ids, valid, overflow_faces = cull_faces(mesh, centers, frames, gripper, settings.max_clusters)
+    # The lists are integer bookkeeping: built without gradients, which reach only the heights.
+    fixed = jax.lax.stop_gradient((centers, frames))
+    ax, ay, az, bx, by, bz, cx, cy, cz = _faces_in_gcs(mesh, ids, *fixed)
+
+    # Faces: turned towards the rays (clockwise seen from +z), within the band and the footprint.
+    gx, gy = (ax + bx + cx) / 3, (ay + by + cy) / 3
+    radius = jnp.sqrt(
+        jnp.maximum(
+            jnp.maximum((ax - gx) ** 2 + (ay - gy) ** 2, (bx - gx) ** 2 + (by - gy) ** 2),
+            (cx - gx) ** 2 + (cy - gy) ** 2,
+        )
     )
-    radii = jnp.asarray(layout.profile_radii)
-    xy = triangles[:, :, :2]
-    centroid = jnp.mean(xy, axis=1)
-    radius = jnp.sqrt(jnp.max(jnp.sum((xy - centroid[:, None]) ** 2, axis=-1), axis=1))
-    size = min(settings.max_spoke_candidates, triangles.shape[0])
-    h = gripper.band_height
-    # A ray from outside a closed, outward-wound mesh enters it through a face turned towards the
-    # ray (clockwise seen from +z); faces turned away or seen edge-on cannot be its first hit.
-    e1, e2 = xy[:, 1] - xy[:, 0], xy[:, 2] - xy[:, 0]
-    facing = (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) < -1e-3 * radius**2
-    usable = valid & facing
+    area2 = _cross2(bx - ax, by - ay, cx - ax, cy - ay)
+    distance = jnp.sqrt(gx**2 + gy**2)
+    usable = (
+        valid
+        & (area2 < -1e-3 * radius**2)
+        & (jnp.minimum(jnp.minimum(az, bz), cz) <= h)
+        & (jnp.maximum(jnp.maximum(az, bz), cz) >= -h)
+        & (distance <= r_g + radius)
+    )
+    # The spokes a face crosses: the arc of its vertices' angles seen from the pad centre (less
+    # than π, as the face misses the centre), or every spoke when its circle holds the centre.
+    # Vertex angles are taken relative to the centroid's as tan⁻¹(cross/dot) ≤ |cross/dot|: the
+    # ratio alone bounds the arc from outside, and a face wider than ±63° takes every spoke.
+    spoke_step = 2 * math.pi / n_spokes
+    mid = _atan2(gy, gx)
+    ratios = []
+    for vx, vy in ((ax, ay), (bx, by), (cx, cy)):
+        along = gx * vx + gy * vy
+        ratios.append(_cross2(gx, gy, vx, vy) / jnp.where(along > 0, along, 1.0))
+        distance = jnp.where(along > 0, distance, 0.0)  # behind the centre: every spoke
+    below = jnp.minimum(jnp.minimum(ratios[0], ratios[1]), ratios[2])
+    above = jnp.maximum(jnp.maximum(ratios[0], ratios[1]), ratios[2])
+    around = (distance <= radius * (1 + 1e-3) + 1e-7) | (jnp.maximum(-below, above) > 2.0)
+    margin = _ANGLE_MARGIN + 1e-5 * radius / jnp.maximum(distance - radius, 1e-9)
+    first = jnp.ceil((mid + below - margin) / spoke_step)
+    last = jnp.floor((mid + above + margin) / spoke_step)
+    first = jnp.where(around, 0, first.astype(jnp.int32))
+    n_crossed = jnp.where(
+        around, n_spokes, jnp.clip(last.astype(jnp.int32) - first + 1, 0, n_spokes)
+    )
+    first = first % n_spokes
+    spoke_bits = (n_spokes - 1).bit_length()
+    face, first, rank, crossing, overflow_crossings = _expand(
+        jnp.where(usable, n_crossed, 0), first, spoke_bits, settings.max_crossings
+    )
 
-    # Distance from each face's circle centre to each spoke's segment, for all spokes at once:
-    # written elementwise, as a (n_spokes, 2) × (2, n) product it was 4× slower on CPU.
-    cx, cy = centroid[:, 0], centroid[:, 1]
-    ux, uy = directions[:, :1], directions[:, 1:]
-    t = jnp.clip(cx * ux + cy * uy, 0.0, gripper.pad_radius)
-    near = usable & ((cx - t * ux) ** 2 + (cy - t * uy) ** 2 <= (radius + 1e-6) ** 2)
+    # Crossings: the spoke's segment t·u, t ∈ [0, r_G], clipped by the face's three edges; an edge
+    # (s → e) keeps cross(e − s, t·u − s) ≤ tol (clockwise), tol well outside the exact test's.
+    spoke = (first + rank) % n_spokes
+    ux, uy = cos[spoke], sin[spoke]
+    face_ids = _rows(ids, face)
+    ax, ay, _, bx, by, _, cx, cy, _ = _faces_in_gcs(mesh, face_ids, *fixed)
+    corners = [(ax, ay), (bx, by), (cx, cy)]
+    tol = 1e-4 * jnp.abs(_cross2(bx - ax, by - ay, cx - ax, cy - ay))
+    t_min, t_max, empty = jnp.zeros_like(ux), jnp.full_like(ux, r_g), ~crossing
+    for (sx, sy), (ex, ey) in zip(corners, corners[1:] + corners[:1]):
+        slope = _cross2(ex - sx, ey - sy, ux, uy)
+        level = _cross2(ex - sx, ey - sy, sx, sy) + tol
+        bound = level / jnp.where(slope == 0, 1.0, slope)
+        t_max = jnp.where(slope > 0, jnp.minimum(t_max, bound), t_max)
+        t_min = jnp.where(slope < 0, jnp.maximum(t_min, bound), t_min)
+        empty = empty | ((slope == 0) & (level < 0))
+    lo = jnp.maximum(jnp.ceil(t_min / step - 1e-3), 0).astype(jnp.int32)
+    hi = jnp.minimum(jnp.floor(t_max / step + 1e-3), n_profile - 1).astype(jnp.int32)
+    n_inside = jnp.where(empty, 0, jnp.maximum(hi - lo + 1, 0))
+    payload = (spoke << (n_profile - 1).bit_length()) | lo
+    pair, payload, rank, sampled, overflow_samples = _expand(
+        n_inside, payload, spoke_bits + (n_profile - 1).bit_length(), settings.max_samples
+    )
 
-    def one_spoke(direction, near_spoke):
-        idx, ok, overflow = _first_indices(near_spoke, size)
-        points = radii[:, None] * direction
-        height, hit = vertical_ray_heights(points, triangles[idx], ok, -h, h)
-        return height, hit, overflow
-
-    heights, hits, overflow = jax.vmap(one_spoke)(directions, near)
-    return heights, hits, jnp.any(overflow)
+    # (face, sample) pairs: the exact test of `vertical_ray_heights`, then the lowest hit per sample.
+    spoke = payload >> (n_profile - 1).bit_length()
+    sample = (payload & ((1 << (n_profile - 1).bit_length()) - 1)) + rank
+    r = jnp.asarray(layout.profile_radii, dtype)[sample]
+    px, py = r * cos[spoke], r * sin[spoke]
+    a_x, a_y, a_z, b_x, b_y, b_z, c_x, c_y, c_z = _faces_in_gcs(
+        mesh, _rows(face_ids, pair), centers, frames
+    )
+    twice_area = _cross2(b_x - a_x, b_y - a_y, c_x - a_x, c_y - a_y)
+    inv = 1.0 / jnp.where(sampled & (twice_area < 0), twice_area, -1.0)
+    wa = _cross2(b_x - px, b_y - py, c_x - px, c_y - py) * inv
+    wb = _cross2(c_x - px, c_y - py, a_x - px, a_y - py) * inv
+    wc = 1.0 - wa - wb
+    eps = 1e-6
+    z = wa * a_z + wb * b_z + wc * c_z
+    hit = sampled & (wa >= -eps) & (wb >= -eps) & (wc >= -eps) & (z >= -h) & (z <= h)
+    b = centers.shape[0]
+    cells = n_spokes * n_profile
+    cell = spoke * n_profile + sample + cells * jnp.arange(b, dtype=jnp.int32)[:, None]
+    cell = jnp.where(hit, cell, b * cells)
+    heights = jnp.full(b * cells, NO_HIT, dtype)
+    heights = heights.at[cell.reshape(-1)].min(jnp.where(hit, z, NO_HIT).reshape(-1), mode="drop")
+    heights = heights.reshape(b, n_spokes, n_profile)
+    overflow = overflow_faces | overflow_crossings | overflow_samples
+    return heights, heights < NO_HIT, overflow
 
 
 def walk_spokes(
@@ -154,7 +328,8 @@ def walk_spokes(
     n_profile = heights.shape[1]
 
     def place(arc_s, clean_s, segment_s):
-        j = jnp.clip(jnp.searchsorted(arc_s, rings, side="right") - 1, 0, n_profile - 2)
+        # searchsorted(side="right") as a count: 13 × 26 compares vectorise, a binary search not.
+        j = jnp.clip(jnp.sum(arc_s[None, :] <= rings[:, None], axis=1) - 1, 0, n_profile - 2)
         frac = jnp.clip((rings - arc_s[j]) / segment_s[j], 0.0, 1.0)
         radius = (j + frac) * step
         height = clean_s[j] + frac * (clean_s[j + 1] - clean_s[j])
@@ -165,6 +340,86 @@ def walk_spokes(
     return radius, height, contact
 
 
+def _pads(
+    mesh: Mesh,
+    centers: jax.Array,
+    approaches: jax.Array,
+    rolls: jax.Array,
+    gripper: Gripper,
+    settings: Settings,
+) -> PadContact:
+    """A batch of grasps at the limits of `settings`; no fallback."""
+    layout = pad_layout(gripper)
+    centers = jnp.asarray(centers, float)
+    frames = jax.vmap(frame_from_approach)(jnp.asarray(approaches, float), rolls)
+    heights, hits, overflow = surface_profiles(mesh, centers, frames, gripper, settings)
+    radius, height, contact = jax.vmap(walk_spokes, in_axes=(0, 0, None))(heights, hits, gripper)
+
+    angles = jnp.asarray(layout.spoke_angles)[:, None]
+    ring_xyz = jnp.stack([radius * jnp.cos(angles), radius * jnp.sin(angles), height], axis=-1)
+    b = centers.shape[0]
+    center_in = hits[:, 0, 0]
+    zeros = jnp.zeros_like(heights[:, 0, 0])
+    vertices = jnp.concatenate(
+        [
+            jnp.stack([zeros, zeros, jnp.where(center_in, heights[:, 0, 0], 0.0)], axis=-1)[
+                :, None
+            ],
+            ring_xyz.reshape(b, -1, 3),
+        ],
+        axis=1,
+    )
+    vertex_contact = jnp.concatenate([center_in[:, None], contact.reshape(b, -1)], axis=1)
+    tri = jnp.asarray(layout.triangles)
+    return PadContact(
+        vertices=vertices,
+        vertex_contact=vertex_contact,
+        arc_length=jnp.broadcast_to(
+            jnp.asarray(layout.arc_length, centers.dtype), (b, layout.n_vertices)
+        ),
+        triangle_contact=jnp.all(vertex_contact[:, tri], axis=2),
+        in_vacuum=jnp.broadcast_to(jnp.asarray(layout.in_vacuum), (b, layout.n_triangles)),
+        frame=frames,
+        center=centers,
+        overflow=overflow,
+    )
+
+
+def project_pads(
+    mesh: Mesh,
+    centers: jax.Array,
+    approaches: jax.Array,
+    rolls: jax.Array,
+    gripper: Gripper = Gripper(),
+    settings: Settings = Settings(),
+    fallback: bool = True,
+) -> PadContact:
+    """Track the pad's deformation for a batch of grasps: centres (B, 3) and approaches (B, 3) in
+    WCS, rolls (B,). Returns a `PadContact` with a leading (B,) axis.
+
+    All grasps are computed together at the limits of `settings`. With `fallback`, those that
+    overflowed are recomputed one by one at `settings.fallback()`, inside the program (which then
+    holds both kernels); without, `overflow` marks them for the caller to redo.
+    """
+    pads = _pads(mesh, centers, approaches, rolls, gripper, settings)
+    if not fallback or settings.fallback_factor == 1:
+        return pads
+
+    def redo(_, grasp):
+        pad, c, d, r = grasp
+
+        def again():
+            one = _pads(mesh, c[None], d[None], r[None], gripper, settings.fallback())
+            return jax.tree.map(lambda x: x[0], one)
+
+        return None, jax.lax.cond(pad.overflow, again, lambda: pad)
+
+    def fix(pads):
+        return jax.lax.scan(redo, None, (pads, centers, approaches, rolls))[1]
+
+    return jax.lax.cond(jnp.any(pads.overflow), fix, lambda pads: pads, pads)
+
+
 def project_pad(
     mesh: Mesh,
     center: jax.Array,
@@ -172,33 +427,11 @@ def project_pad(
     gripper: Gripper = Gripper(),
     settings: Settings = Settings(),
     roll: jax.Array | float = 0.0,
+    fallback: bool = True,
 ) -> PadContact:
-    """Track the pad's deformation for one grasp (center (3,), approach (3,) in WCS)."""
-    layout = pad_layout(gripper)
-    center = jnp.asarray(center, float)
-    frame = frame_from_approach(jnp.asarray(approach, float), roll)
-    triangles, valid, overflow_mesh = cull_candidates(mesh, center, frame, gripper, settings)
-    heights, hits, overflow_spoke = surface_profiles(triangles, valid, gripper, settings)
-    radius, height, contact = walk_spokes(heights, hits, gripper)
-
-    angles = jnp.asarray(layout.spoke_angles)[:, None]
-    ring_xyz = jnp.stack([radius * jnp.cos(angles), radius * jnp.sin(angles), height], axis=-1)
-    center_in = hits[0, 0]
-    vertices = jnp.concatenate(
-        [
-            jnp.stack([0.0, 0.0, jnp.where(center_in, heights[0, 0], 0.0)])[None],
-            ring_xyz.reshape(-1, 3),
-        ]
-    )
-    vertex_contact = jnp.concatenate([center_in[None], contact.reshape(-1)])
-    tri = jnp.asarray(layout.triangles)
-    return PadContact(
-        vertices=vertices,
-        vertex_contact=vertex_contact,
-        arc_length=jnp.asarray(layout.arc_length, center.dtype),
-        triangle_contact=jnp.all(vertex_contact[tri], axis=1),
-        in_vacuum=jnp.asarray(layout.in_vacuum),
-        frame=frame,
-        center=center,
-        overflow=overflow_mesh | overflow_spoke,
-    )
+    """Track the pad's deformation for one grasp (center (3,), approach (3,) in WCS); see
+    `project_pads`, which is also the faster way to project many grasps (under `jax.vmap` the
+    fallback's `lax.cond` becomes a select, computed for every grasp)."""
+    grasp = (jnp.asarray(center, float), jnp.asarray(approach, float), jnp.asarray(roll, float))
+    pads = project_pads(mesh, *(x[None] for x in grasp), gripper, settings, fallback)
+    return jax.tree.map(lambda x: x[0], pads)

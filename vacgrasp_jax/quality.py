@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from vacgrasp_jax.projection import project_pad
+from vacgrasp_jax.projection import project_pad, project_pads
 from vacgrasp_jax.qp import QPSolution, elastic_value, quality_from_value, solve_weights
 from vacgrasp_jax.types import GraspResult, Gripper, Mesh, PadContact, Settings
 from vacgrasp_jax.wrench import GraspMatrix, grasp_matrix
@@ -29,8 +27,7 @@ class GraspDetails:
     result: GraspResult
 
 
-def _details(mesh, center, approach, roll, gripper, settings) -> GraspDetails:
-    pad = project_pad(mesh, center, approach, gripper, settings, roll)
+def _from_pad(pad, gripper, settings) -> GraspDetails:
     gm = grasp_matrix(pad, gripper)
     solution = solve_weights(gm.matrix, gm.contact, gm.pressure, gripper, settings.qp_iterations)
     # Re-evaluated outside the solver so that gradients reach the pose (envelope theorem, see qp).
@@ -49,20 +46,73 @@ def _details(mesh, center, approach, roll, gripper, settings) -> GraspDetails:
     return GraspDetails(pad, gm, solution, result)
 
 
-def _single(mesh, center, approach, roll, gripper, settings) -> GraspResult:
-    return _details(mesh, center, approach, roll, gripper, settings).result
+def _details(mesh, center, approach, roll, gripper, settings, fallback=True) -> GraspDetails:
+    pad = project_pad(mesh, center, approach, gripper, settings, roll, fallback)
+    return _from_pad(pad, gripper, settings)
 
 
-_single_jit = jax.jit(_single, static_argnames=("gripper", "settings"))
+_details_jit = jax.jit(_details, static_argnames=("gripper", "settings", "fallback"))
 
 
-@functools.partial(jax.jit, static_argnames=("gripper", "settings"))
-def _batch_jit(mesh, centers, approaches, rolls, gripper, settings) -> GraspResult:
-    return jax.lax.map(
-        lambda g: _single(mesh, g[0], g[1], g[2], gripper, settings),
-        (centers, approaches, rolls),
-        batch_size=settings.batch_size,
+def _tracing(*trees) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(trees))
+
+
+def with_fallback(kernel, mesh, grasps, settings, overflow=lambda r: r.overflow):
+    """`kernel(mesh, *grasps, settings, fallback)` with the overflow fallback on the host.
+
+    The kernel runs at the limits of `settings` without a fallback of its own; the grasps that
+    overflowed, usually none or a few, are run again at `settings.fallback()` and put in place. So
+    the common program holds one projection kernel, not two, and compiles faster; the larger one
+    compiles only when some grasp needs it. Under tracing (the caller's `jit`, `grad`, …) the
+    fallback stays inside the program instead.
+    """
+    if _tracing(mesh, grasps):
+        return kernel(mesh, *grasps, settings, True)
+    result = kernel(mesh, *grasps, settings, False)
+    redo = np.flatnonzero(np.asarray(overflow(result)))
+    if len(redo) and settings.fallback_factor > 1:
+        size = _bucket(len(redo), settings.batch_size)
+        picked = np.pad(redo, (0, size - len(redo)), mode="edge")
+        again = kernel(mesh, *(x[picked] for x in grasps), settings.fallback(), False)
+        result = jax.tree.map(lambda x, y: x.at[redo].set(y[: len(redo)]), result, again)
+    return result
+
+
+def map_chunks(fn, grasps, size: int):
+    """`fn` over chunks of `size` grasps, one chunk after another (`lax.map`), then concatenated.
+
+    `grasps` is a pytree of arrays with a leading batch axis; the last chunk is padded by
+    repeating the last grasp, and the padding is cut from the result.
+    """
+    n = jax.tree.leaves(grasps)[0].shape[0]
+    size = min(size, n)
+    total = -(-n // size) * size
+    grasps = jax.tree.map(
+        lambda x: jnp.pad(x, [(0, total - n)] + [(0, 0)] * (x.ndim - 1), mode="edge"), grasps
     )
+    chunks = jax.tree.map(lambda x: x.reshape(-1, size, *x.shape[1:]), grasps)
+    results = jax.lax.map(fn, chunks)
+    return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:])[:n], results)
+
+
+def batch_quality(
+    mesh, centers, approaches, rolls, gripper, settings, fallback=True
+) -> GraspResult:
+    """Traceable batched kernel for (B, 3) centres, (B, 3) approaches and (B,) rolls.
+
+    Chunks of `settings.batch_size` grasps are vectorised; with `fallback`, projections that
+    overflow are redone one by one inside their chunk (`project_pads`).
+    """
+
+    def chunk(grasps):
+        pads = project_pads(mesh, *grasps, gripper, settings, fallback)
+        return jax.vmap(lambda pad: _from_pad(pad, gripper, settings).result)(pads)
+
+    return map_chunks(chunk, (centers, approaches, rolls), settings.batch_size)
+
+
+_batch_jit = jax.jit(batch_quality, static_argnames=("gripper", "settings", "fallback"))
 
 
 def _bucket(n: int, chunk: int) -> int:
@@ -137,15 +187,21 @@ def grasp_quality(
     """
     batched, center, approach, roll = _as_batch(center, approach, roll)
     if not batched:
-        return _single_jit(mesh, center, approach, roll, gripper, settings)
+        center, approach, roll = center[None], approach[None], roll[None]
     n = center.shape[0]
     size = _bucket(n, settings.batch_size) if n > settings.batch_size else n
     pad = ((0, size - n), (0, 0))
-    centers = jnp.pad(center, pad, mode="edge")
-    approaches = jnp.pad(approach, pad, mode="edge")
-    rolls = jnp.pad(roll, pad[0], mode="edge")
-    result = _batch_jit(mesh, centers, approaches, rolls, gripper, settings)
-    return jax.tree.map(lambda x: x[:n], result)
+    grasps = (
+        jnp.pad(center, pad, mode="edge"),
+        jnp.pad(approach, pad, mode="edge"),
+        jnp.pad(roll, pad[0], mode="edge"),
+    )
+
+    def kernel(mesh, centers, approaches, rolls, settings, fallback):
+        return _batch_jit(mesh, centers, approaches, rolls, gripper, settings, fallback)
+
+    result = with_fallback(kernel, mesh, grasps, settings)
+    return jax.tree.map(lambda x: x[:n] if batched else x[0], result)
 
 
 def grasp_details(
@@ -158,14 +214,10 @@ def grasp_details(
     settings: Settings = Settings(),
 ) -> GraspDetails:
     """All intermediate stages of one grasp: pad in contact, triangles, G, W, and the result."""
-    return _details_jit(
-        mesh,
-        jnp.asarray(center, float),
-        jnp.asarray(approach, float),
-        jnp.asarray(roll, float),
-        gripper,
-        settings,
-    )
-
-
-_details_jit = jax.jit(_details, static_argnames=("gripper", "settings"))
+    grasp = tuple(jnp.asarray(x, float) for x in (center, approach, roll))
+    if _tracing(mesh, grasp):
+        return _details_jit(mesh, *grasp, gripper, settings, fallback=True)
+    details = _details_jit(mesh, *grasp, gripper, settings, fallback=False)
+    if bool(details.result.overflow) and settings.fallback_factor > 1:
+        details = _details_jit(mesh, *grasp, gripper, settings.fallback(), fallback=False)
+    return details

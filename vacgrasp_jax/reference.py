@@ -21,23 +21,20 @@ import jax
 import numpy as np
 from scipy import sparse
 
-from vacgrasp_jax.projection import project_pad
+from vacgrasp_jax.projection import project_pads
 from vacgrasp_jax.qp import IDEAL_WRENCH, violation_weights, wrench_limits
-from vacgrasp_jax.quality import _as_batch
+from vacgrasp_jax.quality import _as_batch, map_chunks, with_fallback
 from vacgrasp_jax.types import GraspResult, Gripper, Mesh, Settings
 from vacgrasp_jax.wrench import grasp_matrix
 
 
-@functools.partial(jax.jit, static_argnames=("gripper", "settings"))
-def _stages(mesh, centers, approaches, rolls, gripper, settings):
-    def one(c, d, r):
-        pad = project_pad(mesh, c, d, gripper, settings, r)
-        gm = grasp_matrix(pad, gripper)
-        return gm, pad.overflow
+@functools.partial(jax.jit, static_argnames=("gripper", "settings", "fallback"))
+def _stages(mesh, centers, approaches, rolls, gripper, settings, fallback):
+    def chunk(grasps):
+        pads = project_pads(mesh, *grasps, gripper, settings, fallback)
+        return jax.vmap(lambda pad: grasp_matrix(pad, gripper))(pads), pads.overflow
 
-    return jax.lax.map(
-        lambda g: one(*g), (centers, approaches, rolls), batch_size=settings.batch_size
-    )
+    return map_chunks(chunk, (centers, approaches, rolls), settings.batch_size)
 
 
 def _solve(P, q, A, b, cones):
@@ -121,7 +118,12 @@ def grasp_quality_reference(
     batched, center, approach, roll = _as_batch(center, approach, roll)
     if not batched:
         center, approach, roll = center[None], approach[None], roll[None]
-    gm, overflow = jax.device_get(_stages(mesh, center, approach, roll, gripper, settings))
+
+    def kernel(mesh, centers, approaches, rolls, settings, fallback):
+        return _stages(mesh, centers, approaches, rolls, gripper, settings, fallback)
+
+    stages = with_fallback(kernel, mesh, (center, approach, roll), settings, lambda r: r[1])
+    gm, overflow = jax.device_get(stages)
     rows = []
     for i in range(center.shape[0]):
         sol = solve_weights_reference(gm.matrix[i], gm.contact[i], gm.pressure[i], gripper)

@@ -61,7 +61,7 @@ from vacgrasp_jax.geometry import frame_from_approach
 from vacgrasp_jax.meshes import MeshError, MeshWarning, load_folder, pose_mesh, to_trimesh
 from vacgrasp_jax.objects import default_objects
 from vacgrasp_jax.patches import patch_from_points
-from vacgrasp_jax.quality import _single
+from vacgrasp_jax.quality import batch_quality
 from vacgrasp_jax.sampling import cone_directions
 from vacgrasp_jax.types import Mesh
 
@@ -359,12 +359,7 @@ def _observe_unit(
 @functools.partial(jax.jit, static_argnames=("gripper", "settings"))
 def _label_unit(mesh, pose, centers, approaches, rolls, *, gripper, settings):
     """One unit: the quality of each chosen grasp on the posed object."""
-    obj = pose_mesh(mesh, pose)
-    return jax.lax.map(
-        lambda g: _single(obj, g[0], g[1], g[2], gripper, settings),
-        (centers, approaches, rolls),
-        batch_size=settings.batch_size,
-    )
+    return batch_quality(pose_mesh(mesh, pose), centers, approaches, rolls, gripper, settings)
 
 
 class Synthesizer:

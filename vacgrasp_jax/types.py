@@ -6,6 +6,7 @@ numerical settings recompiles, while a change of mesh of the same size bucket or
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -76,14 +77,43 @@ class Settings:
     Attributes:
       qp_iterations: interior-point iterations of the weight QP (the paper allows 100 of its solver).
       max_clusters: face clusters (16 faces each) kept per grasp after culling to the pad's cylinder.
-      max_spoke_candidates: faces of those kept per spoke after culling to the spoke's strip.
+      max_crossings: (face, spoke) crossings listed per grasp (see `projection`).
+      max_samples: (face, profile sample) pairs ray-tested per grasp.
+      fallback_factor: a grasp that overflows one of the three limits is recomputed with all of them
+        this many times larger; only if that overflows too is `overflow` set.
       batch_size: grasps evaluated together inside `lax.map` for batched calls.
     """
 
     qp_iterations: int = struct.field(pytree_node=False, default=16)
-    max_clusters: int = struct.field(pytree_node=False, default=512)
-    max_spoke_candidates: int = struct.field(pytree_node=False, default=256)
+    max_clusters: int = struct.field(pytree_node=False, default=384)
+    max_crossings: int = struct.field(pytree_node=False, default=4096)
+    max_samples: int = struct.field(pytree_node=False, default=2048)
+    fallback_factor: int = struct.field(pytree_node=False, default=4)
     batch_size: int = struct.field(pytree_node=False, default=32)
+
+    def fallback(self) -> Settings:
+        """The settings a grasp that overflowed is recomputed with: limits × `fallback_factor`."""
+        k = self.fallback_factor
+        return dataclasses.replace(
+            self,
+            max_clusters=k * self.max_clusters,
+            max_crossings=k * self.max_crossings,
+            max_samples=k * self.max_samples,
+            fallback_factor=1,
+        )
+
+    def __post_init__(self):
+        for name in (
+            "qp_iterations",
+            "max_clusters",
+            "max_crossings",
+            "max_samples",
+            "fallback_factor",
+            "batch_size",
+        ):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"Settings: invalid {name}={value!r}")
 
 
 @struct.dataclass
@@ -124,7 +154,8 @@ class PadContact:
       in_vacuum: (n_triangles,) bool, triangle lies in Reg.V (all vertices at arc length ≤ r_v).
       frame: (3, 3) rows are the GCS x, y, z axes in WCS.
       center: (3,) WCS origin of the GCS (the grasp's contact point) [m].
-      overflow: () bool, culling dropped candidate triangles (raise `Settings.max_*`).
+      overflow: () bool, candidate lists overflowed even at the fallback limits (raise
+        `Settings.max_*`).
     """
 
     vertices: jax.Array
@@ -151,7 +182,8 @@ class GraspResult:
       wrench: (4,) G W / A^G, the normalised (F_x, F_y, F_z, T_z) at the optimal weights
         (T_z in metres, as in eq. (11)).
       violation: () largest normalised wrench-limit violation at the optimal weights.
-      overflow: () bool, culling dropped candidate triangles; the result may be wrong.
+      overflow: () bool, candidate lists overflowed even at the fallback limits; the result
+        may be wrong.
     """
 
     q: jax.Array

@@ -1,0 +1,152 @@
+"""Deformation tracking: the face-list surface profiles against brute-force ray casting, the
+overflow fallback, and batched against single projections.
+
+Every mesh here is in the 4096-face bucket (the YCB fixture and the embedded cube and torus), and
+every batch has 16 grasps, so the module compiles each kernel once.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+from vacgrasp_jax.geometry import frame_from_approach, vertical_ray_heights
+from vacgrasp_jax.meshes import load_folder, to_trimesh
+from vacgrasp_jax.objects import default_objects
+from vacgrasp_jax.pad import pad_layout
+from vacgrasp_jax.projection import project_pad, project_pads, surface_profiles
+from vacgrasp_jax.quality import grasp_quality
+from vacgrasp_jax.types import Gripper, Settings
+
+GRIPPER = Gripper()
+SETTINGS = Settings()
+N_GRASPS = 16
+# Limits far too small for any grasp here: every one overflows and is recomputed.
+TINY = Settings(max_clusters=4, max_crossings=32, max_samples=32, fallback_factor=256)
+
+
+def grasps(mesh, seed: int, cone: float = math.radians(30.0)):
+    """Surface points and approaches within `cone` of the inward normal (16 of each)."""
+    surface = to_trimesh(mesh)
+    points, faces = trimesh.sample.sample_surface(surface, N_GRASPS, seed=seed)
+    rng = np.random.default_rng(seed)
+    inward = -np.asarray(surface.face_normals)[faces]
+    tilt = rng.normal(size=inward.shape) * math.tan(cone) / 2
+    approach = inward + tilt - np.sum(tilt * inward, axis=1, keepdims=True) * inward
+    return jnp.asarray(points, jnp.float32), jnp.asarray(approach, jnp.float32)
+
+
+@pytest.fixture(scope="module")
+def meshes(request):
+    objects = default_objects()
+    found = {name: objects[name] for name in ("cube", "torus")}
+    try:
+        folder = request.getfixturevalue("ycb_fixture_dir")
+    except pytest.skip.Exception:
+        return found  # the embedded objects alone
+    return found | dict(sorted(load_folder(folder).items())[:4])
+
+
+@jax.jit
+def _brute_force(mesh, center, approach):
+    """First hits of every profile ray against every face of the mesh (no culling)."""
+    layout = pad_layout(GRIPPER)
+    frame = frame_from_approach(approach)
+    triangles = (mesh.triangles - center) @ frame.T
+    directions = np.stack([np.cos(layout.spoke_angles), np.sin(layout.spoke_angles)], 1)
+    points = layout.profile_radii[None, :, None] * directions[:, None, :]
+    h = GRIPPER.band_height
+    # Faces turned towards the rays only, as in `projection` (meshes are wound outwards).
+    xy = triangles[:, :, :2]
+    centroid = jnp.mean(xy, axis=1)
+    radius2 = jnp.max(jnp.sum((xy - centroid[:, None]) ** 2, axis=-1), axis=1)
+    e1, e2 = xy[:, 1] - xy[:, 0], xy[:, 2] - xy[:, 0]
+    facing = (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) < -1e-3 * radius2
+    height, hit = vertical_ray_heights(
+        jnp.asarray(points.reshape(-1, 2), jnp.float32), triangles, mesh.valid & facing, -h, h
+    )
+    return height.reshape(points.shape[:2]), hit.reshape(points.shape[:2])
+
+
+@jax.jit
+def _profiles(mesh, centers, approaches):
+    frames = jax.vmap(frame_from_approach)(approaches)
+    return surface_profiles(mesh, centers, frames, GRIPPER, SETTINGS)
+
+
+def test_profiles_match_brute_force_ray_casting(meshes):
+    """Same hits and heights as casting every ray against every face, on real and embedded meshes."""
+    for seed, (name, mesh) in enumerate(meshes.items()):
+        centers, approaches = grasps(mesh, seed)
+        heights, hits, overflow = _profiles(mesh, centers, approaches)
+        assert not np.any(overflow), name
+        for i in range(N_GRASPS):
+            expected, expected_hit = _brute_force(mesh, centers[i], approaches[i])
+            np.testing.assert_array_equal(hits[i], expected_hit, err_msg=f"{name} grasp {i}")
+            np.testing.assert_allclose(
+                np.where(hits[i], heights[i], 0.0),
+                np.where(expected_hit, expected, 0.0),
+                atol=1e-6,
+                err_msg=f"{name} grasp {i}",
+            )
+
+
+@pytest.mark.slow  # two more compiles; the host-side fallback is tested below by default
+def test_overflowing_grasps_are_recomputed_in_the_program(meshes):
+    """With limits nothing fits in, the in-program fallback gives the default limits' pads."""
+    mesh = meshes["torus"]
+    centers, approaches = grasps(mesh, 7)
+    rolls = jnp.zeros(N_GRASPS)
+    default = jax.jit(project_pads, static_argnames=("gripper", "settings"))
+    expected = default(mesh, centers, approaches, rolls, GRIPPER, SETTINGS)
+    recovered = default(mesh, centers, approaches, rolls, GRIPPER, TINY)
+    assert not np.any(expected.overflow) and not np.any(recovered.overflow)
+    np.testing.assert_array_equal(recovered.vertex_contact, expected.vertex_contact)
+    np.testing.assert_allclose(recovered.vertices, expected.vertices, atol=1e-7)
+    # Without room to fall back, the overflow is reported.
+    stuck = Settings(max_clusters=4, max_crossings=32, max_samples=32, fallback_factor=1)
+    assert np.all(default(mesh, centers, approaches, rolls, GRIPPER, stuck).overflow)
+
+
+@pytest.mark.slow  # `test_quality` checks batched against single grasps end to end
+def test_batched_projection_equals_single(meshes):
+    mesh = meshes["cube"]
+    centers, approaches = grasps(mesh, 3)
+    rolls = jnp.linspace(0.0, 1.0, N_GRASPS)
+    batched = project_pads(mesh, centers, approaches, rolls, GRIPPER, SETTINGS)
+    single = jax.jit(project_pad, static_argnames=("gripper", "settings"))
+    for i in range(0, N_GRASPS, 5):
+        one = single(mesh, centers[i], approaches[i], GRIPPER, SETTINGS, rolls[i])
+        np.testing.assert_array_equal(one.vertex_contact, batched.vertex_contact[i])
+        np.testing.assert_allclose(one.vertices, batched.vertices[i], atol=1e-7)
+
+
+def test_quality_is_unchanged_by_the_fallback(meshes):
+    """`grasp_quality` redoes overflowing grasps at `Settings.fallback()`: same q, no overflow."""
+    mesh = meshes["torus"]
+    centers, approaches = grasps(mesh, 11)
+    expected = grasp_quality(mesh, centers, approaches)
+    recovered = grasp_quality(mesh, centers, approaches, settings=TINY)
+    assert not np.any(expected.overflow) and not np.any(recovered.overflow)
+    np.testing.assert_allclose(recovered.q, expected.q, atol=1e-6)
+    np.testing.assert_array_equal(recovered.n_contact, expected.n_contact)
+
+
+def test_fallback_settings():
+    bigger = Settings(max_clusters=8, max_crossings=16, max_samples=32, fallback_factor=3).fallback()
+    assert (bigger.max_clusters, bigger.max_crossings, bigger.max_samples) == (24, 48, 96)
+    assert bigger.fallback_factor == 1 and bigger.fallback() == bigger
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("max_clusters", 0), ("max_samples", -1), ("fallback_factor", 0), ("qp_iterations", 1.5)],
+)
+def test_invalid_settings_raise(field, value):
+    with pytest.raises(ValueError, match=field):
+        Settings(**{field: value})
