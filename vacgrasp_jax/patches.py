@@ -28,8 +28,8 @@ Fill value: a cell with no points reads z = H ("nothing within the pad's reach",
 surface at the far edge of the band) and x, y = the cell's centre, so the x and y channels always
 hold the grid and an empty patch is a fixed, documented array (`empty_patch`).
 
-Everything has static shapes and no Python loops over points (one segment-sum), so the function
-jits and vmaps over grasps; `patches_from_points` does the batched call.
+Everything has static shapes and no Python loops over points (one scatter-add per channel), so
+the function jits and vmaps over grasps; `patches_from_points` is the faster batched call.
 """
 
 from __future__ import annotations
@@ -62,6 +62,41 @@ def empty_patch(gripper: Gripper = Gripper()) -> np.ndarray:
     return np.stack([x, y, z]).astype(np.float32)
 
 
+def _binned(points, valid, centers, frames, gripper) -> jax.Array:
+    """Patches (B, 3, 24, 24) of grasps `centers` (B, 3), `frames` (B, 3, 3) on one cloud
+    `points` (n, 3) shared by all, or one cloud per grasp (B, n, 3), with `valid` to match.
+
+    Batched by hand, with one flat scatter-add per channel: under `vmap` the sums became
+    (n, 4)-shaped scatters whose arithmetic XLA CPU did not vectorise (3× slower).
+    """
+    r, h = gripper.pad_radius, gripper.band_height
+    n_cells = PATCH_SIZE * PATCH_SIZE
+    points = jnp.asarray(points, jnp.float32)
+    frames = jnp.asarray(frames, jnp.float32)
+    centers = jnp.asarray(centers, jnp.float32)
+    b = centers.shape[0]
+    # GCS coordinates frame (p − c), written per coordinate (as a matrix product it was slower).
+    d = [points[..., k] - centers[:, k : k + 1] for k in range(3)]  # (B, n) each
+    f = frames[:, :, :, None]
+    x, y, z = (d[0] * f[:, i, 0] + d[1] * f[:, i, 1] + d[2] * f[:, i, 2] for i in range(3))
+    inside = valid & (jnp.abs(x) <= r) & (jnp.abs(y) <= r) & (z <= h)
+    scale = PATCH_SIZE / (2.0 * r)
+    col = jnp.clip(jnp.floor((x + r) * scale), 0, PATCH_SIZE - 1).astype(jnp.int32)
+    row = jnp.clip(jnp.floor((y + r) * scale), 0, PATCH_SIZE - 1).astype(jnp.int32)
+    first = n_cells * jnp.arange(b, dtype=jnp.int32)[:, None]
+    cell = jnp.where(inside, first + row * PATCH_SIZE + col, b * n_cells).reshape(
+        -1
+    )  # b·cells: dropped
+    values = jnp.stack([x, y, jnp.maximum(z, -h), jnp.ones_like(x)], axis=-1).reshape(-1, 4)
+    sums = jnp.zeros((b * n_cells, 4), jnp.float32).at[cell].add(values, mode="drop")
+    sums = sums.reshape(b, n_cells, 4)
+    count = sums[..., 3]
+    mean = jnp.moveaxis(sums[..., :3], 2, 1) / jnp.maximum(count, 1.0)[:, None]  # (B, 3, cells)
+    fill = jnp.asarray(empty_patch(gripper).reshape(3, n_cells))
+    patch = jnp.where(count[:, None] > 0, mean, fill)
+    return patch.reshape(b, 3, PATCH_SIZE, PATCH_SIZE)
+
+
 def patch_from_points(
     points: jax.Array,
     valid: jax.Array,
@@ -80,26 +115,8 @@ def patch_from_points(
     Returns:
       (3, PATCH_SIZE, PATCH_SIZE) float32: mean GCS x, y, z [m] per cell, [channel, row=y, col=x].
     """
-    r, h = gripper.pad_radius, gripper.band_height
-    n_cells = PATCH_SIZE * PATCH_SIZE
-    points = jnp.asarray(points, jnp.float32)
-    frame = jnp.asarray(frame, jnp.float32)
-    # GCS coordinates frame (p − c), written per coordinate: as an (n, 3) × (3, 3) product under
-    # vmap it was 4× slower on CPU.
-    d = [points[:, k] - center[k] for k in range(3)]
-    x, y, z = (d[0] * frame[i, 0] + d[1] * frame[i, 1] + d[2] * frame[i, 2] for i in range(3))
-    inside = valid & (jnp.abs(x) <= r) & (jnp.abs(y) <= r) & (z <= h)
-    scale = PATCH_SIZE / (2.0 * r)
-    col = jnp.clip(jnp.floor((x + r) * scale), 0, PATCH_SIZE - 1).astype(jnp.int32)
-    row = jnp.clip(jnp.floor((y + r) * scale), 0, PATCH_SIZE - 1).astype(jnp.int32)
-    cell = jnp.where(inside, row * PATCH_SIZE + col, n_cells)  # n_cells: the discard bin
-    values = jnp.stack([x, y, jnp.maximum(z, -h), jnp.ones_like(x)], axis=1)
-    sums = jax.ops.segment_sum(values, cell, num_segments=n_cells + 1)[:n_cells]
-    count = sums[:, 3:]
-    mean = sums[:, :3] / jnp.maximum(count, 1.0)
-    fill = jnp.asarray(empty_patch(gripper).reshape(3, n_cells).T)
-    patch = jnp.where(count > 0, mean, fill)
-    return patch.T.reshape(3, PATCH_SIZE, PATCH_SIZE)
+    center = jnp.asarray(center, jnp.float32)
+    return _binned(points, valid, center[None], jnp.asarray(frame)[None], gripper)[0]
 
 
 @functools.partial(jax.jit, static_argnames=("gripper",))
@@ -110,14 +127,13 @@ def patches_from_points(
     frames: jax.Array,
     gripper: Gripper = Gripper(),
 ) -> jax.Array:
-    """Patches of many grasps on one cloud: `patch_from_points` vmapped over (centers, frames).
+    """Patches of many grasps: `patch_from_points` for each (center, frame), batched.
 
     Args:
-      points: (n_points, 3) WCS [m]; valid: (n_points,) bool.
+      points: (n_points, 3) one WCS cloud for every grasp, or (n_grasps, n_points, 3) one cloud
+        per grasp [m]; valid: (n_points,) or (n_grasps, n_points) bool, to match.
       centers: (n_grasps, 3) contact points [m]; frames: (n_grasps, 3, 3) GCS axes (rows).
     Returns:
       (n_grasps, 3, PATCH_SIZE, PATCH_SIZE).
     """
-    return jax.vmap(patch_from_points, in_axes=(None, None, 0, 0, None))(
-        points, valid, centers, frames, gripper
-    )
+    return _binned(points, valid, centers, frames, gripper)

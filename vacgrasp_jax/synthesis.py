@@ -21,7 +21,7 @@ One unit (S-1.01 … S-1.06 and the simulation, per grasp):
      on faces turned away from it are not drawn; one whose contact point the camera does not see
      (its pixel's depth is not c's: occluded, or a crack) is replaced by the next: `_OVERSAMPLE`
      candidates per grasp are drawn, and the first visible ones are kept, in order.
-  4. Label: `grasp_quality` on the posed object; patch: `patch_from_points` on the points of the
+  4. Label: `grasp_quality` on the posed object; patch: `patches_from_points` on the points of the
      image window around c's pixel that can hold the pad's footprint (the whole cloud gives the
      same patch; the window only saves work).
 
@@ -60,8 +60,8 @@ from vacgrasp_jax.dataset import DatasetWriter
 from vacgrasp_jax.geometry import frame_from_approach
 from vacgrasp_jax.meshes import MeshError, MeshWarning, load_folder, pose_mesh, to_trimesh
 from vacgrasp_jax.objects import default_objects
-from vacgrasp_jax.patches import patch_from_points
-from vacgrasp_jax.quality import batch_quality
+from vacgrasp_jax.patches import patches_from_points
+from vacgrasp_jax.quality import batch_quality, map_chunks
 from vacgrasp_jax.sampling import cone_directions
 from vacgrasp_jax.types import Mesh
 
@@ -349,10 +349,13 @@ def _observe_unit(
         window = jax.lax.dynamic_slice(padded, (row, col), (h, w))
         corner = jnp.stack([row - h // 2, col - w // 2])
         points, mask = depth_to_points(window, camera_pose, camera, corner)
-        patch = patch_from_points(points, mask, c, frame_from_approach(d, roll), gripper)
-        return patch, visible
+        return points, mask, frame_from_approach(d, roll), visible
 
-    patches, visible = jax.lax.map(one, (centers, approaches, rolls), batch_size=16)
+    def chunk(grasps):
+        points, mask, frames, visible = jax.vmap(one)(grasps)
+        return patches_from_points(points, mask, grasps[0], frames, gripper), visible
+
+    patches, visible = map_chunks(chunk, (centers, approaches, rolls), 16)
     return patches, visible, camera_pose, overflow
 
 
