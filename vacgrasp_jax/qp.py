@@ -15,14 +15,14 @@ optimal value: on feasible grasps that is eq. (11), exp(−‖s(GW − Λ)‖); 
 smoothly with the violation (q → 0 as the contact slips), so q is continuous across the friction
 cone's edge and differentiable everywhere.
 
-Solver. A primal–dual interior-point method (Mehrotra predictor–corrector) with a fixed budget
-of iterations (12 by default; they take the mean complementarity gap down about six orders of
-magnitude, to GAP_FLOOR). Rows are scaled so the torque is a force (T_z / r_G) and the cost to unit
-curvature. The Newton system is diag(D) + Ĝᵀ E Ĝ plus one equality, D = z₁/s₁ + z₂/s₂ from the
-weight box: Ĝ has 4 rows, so the Woodbury identity turns each solve into one 5 × 5 system in the rows
-R = (Ĝ; m) (m the contact mask, the equality's row) with matrix diag(E⁻¹, 0) + R D⁻¹ Rᵀ; nothing
-n × n is ever built. (An OSQP-style ADMM with 150 iterations was tried first: in float32 it stalled
-1e-4–3e-3 away from active limits.)
+Solver. A primal–dual interior-point method (Mehrotra predictor–corrector) with a fixed budget of
+iterations (`Settings.qp_iterations`, 16; 12 already take the mean complementarity gap down about
+six orders of magnitude, to GAP_FLOOR). Rows are scaled so the torque is a force (T_z / r_G) and
+the cost to unit curvature. The Newton system is diag(D) + Ĝᵀ E Ĝ plus one equality, D = z₁/s₁ +
+z₂/s₂ from the weight box: Ĝ has 4 rows, so the Woodbury identity turns each solve into one 5 × 5
+system in the rows R = (Ĝ; m) (m the contact mask, the equality's row) with matrix diag(E⁻¹, 0) + R
+D⁻¹ Rᵀ; nothing n × n is ever built. (An OSQP-style ADMM with 150 iterations was tried first: in
+float32 it stalled 1e-4–3e-3 away from active limits.)
 
 Start. The box centre w = 1 with unit box duals, so every box product s z is σ_W; the limit slacks
 t just above the violation of w = 1, with the duals of s₃, s₄ centred at the same σ_W and z₅ taking
@@ -175,7 +175,7 @@ def solve_weights(
     contact: jax.Array,
     pressure: jax.Array,
     gripper: Gripper,
-    iterations: int = 12,
+    iterations: int = 16,
 ) -> QPSolution:
     """Solve the elastic weight QP of one grasp (see module doc). No gradient flows through it.
 
