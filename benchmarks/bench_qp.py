@@ -7,8 +7,8 @@
 Grasp matrices come from the YCB bench meshes: per mesh, B grasps with the approach within 15° of
 the inward normal and W within 30° (often outside the friction cone, so infeasible), each through
 the jitted `project_pad` + `grasp_matrix`. The solver is then timed on those matrices batched as
-`grasp_quality` batches it (`lax.map` over `Settings.batch_size` grasps, vmapped inside); the
-figure is the median over R runs after a compiling one. Accuracy is against the exact Clarabel
+`grasp_quality` batches it (chunks of `Settings.batch_size` grasps, vmapped, one chunk after
+another under `lax.map`); the figure is the median over R runs after a compiling one. Accuracy is against the exact Clarabel
 reference (`solve_weights_reference`) on the first C grasps of each cone and mesh: |Δq| with
 q = `quality_from_value(value)`, and agreement of the feasible flag (JAX: violation <=
 `quality.FEASIBILITY_TOL`; Clarabel: the hard QP is feasible).

@@ -138,7 +138,9 @@ def test_quality_is_unchanged_by_the_fallback(meshes):
 
 
 def test_fallback_settings():
-    bigger = Settings(max_clusters=8, max_crossings=16, max_samples=32, fallback_factor=3).fallback()
+    bigger = Settings(
+        max_clusters=8, max_crossings=16, max_samples=32, fallback_factor=3
+    ).fallback()
     assert (bigger.max_clusters, bigger.max_crossings, bigger.max_samples) == (24, 48, 96)
     assert bigger.fallback_factor == 1 and bigger.fallback() == bigger
 

@@ -28,6 +28,7 @@ from vacgrasp_jax.types import Gripper, Settings
 GRIPPER = Gripper()
 SETTINGS = Settings()
 CONE = math.radians(20.0)  # approach tilted uniformly within this cone about the inward normal
+WIDE_CONES = (math.radians(35.0), math.radians(60.0))  # past the friction cone's edge (~17–20°)
 GRASPS_PER_MESH = 33  # 8 YCB + 2 embedded meshes → 330 grasps; 33..64 share the 64-grasp compile
 EMBEDDED = ("cube", "torus")  # embedded objects in the YCB fixture's 4096-face bucket
 Q_TOL = 1e-3
@@ -49,20 +50,20 @@ def tilted_within_cone(axis: np.ndarray, cone: float, rng: np.random.Generator) 
     )
 
 
-def random_grasps(mesh, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Area-weighted surface points and approaches within `CONE` of the inward normal."""
+def random_grasps(mesh, n: int, seed: int, cone: float = CONE) -> tuple[np.ndarray, np.ndarray]:
+    """Area-weighted surface points and approaches within `cone` of the inward normal."""
     surface = to_trimesh(mesh)
     points, faces = trimesh.sample.sample_surface(surface, n, seed=seed)
     inward = -np.asarray(surface.face_normals)[faces]
-    return np.asarray(points), tilted_within_cone(inward, CONE, np.random.default_rng(seed))
+    return np.asarray(points), tilted_within_cone(inward, cone, np.random.default_rng(seed))
 
 
-def compare(meshes: dict) -> dict:
-    """JAX and Clarabel results for `GRASPS_PER_MESH` random grasps on each mesh."""
+def compare(meshes: dict, cone: float = CONE) -> dict:
+    """JAX and Clarabel results for `GRASPS_PER_MESH` random grasps within `cone` on each mesh."""
     rows = dict(name=[], q_jax=[], q_ref=[], feasible_jax=[], feasible_ref=[], overflow=[])
     for seed, (name, mesh) in enumerate(sorted(meshes.items())):
         assert mesh.n_faces == 4096, f"{name}: keep the test meshes in one face bucket"
-        centers, approaches = random_grasps(mesh, GRASPS_PER_MESH, seed)
+        centers, approaches = random_grasps(mesh, GRASPS_PER_MESH, seed, cone)
         fast = jax.device_get(grasp_quality(mesh, centers, approaches, GRIPPER, settings=SETTINGS))
         exact = grasp_quality_reference(mesh, centers, approaches, GRIPPER, settings=SETTINGS)
         rows["name"] += [name] * GRASPS_PER_MESH
@@ -117,6 +118,20 @@ def test_jax_matches_clarabel_on_embedded_objects(embedded_rows):
     """The same comparison without downloaded meshes (runs where the YCB fixture is absent)."""
     within, flags, _, report = agreement_report(embedded_rows)
     print(report)
+    assert within >= REQUIRED_FRACTION and flags >= REQUIRED_FRACTION, report
+
+
+def test_jax_matches_clarabel_on_wide_cone_grasps():
+    """Approaches within 35° and 60° of the normal, on the embedded objects: the elastic optimum
+    and the flag must also be right where the limits cannot all be met, and where an active limit
+    drives both its slack and its violation to zero (float32's hardest case for the solver)."""
+    objects = default_objects()
+    meshes = {name: objects[name] for name in EMBEDDED}
+    parts = [compare(meshes, cone) for cone in WIDE_CONES]
+    rows = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
+    within, flags, _, report = agreement_report(rows)
+    print(report)
+    assert np.sum(~rows["feasible_ref"]) >= 15, report  # the sample does reach past the cone
     assert within >= REQUIRED_FRACTION and flags >= REQUIRED_FRACTION, report
 
 

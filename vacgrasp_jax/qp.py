@@ -16,10 +16,10 @@ smoothly with the violation (q → 0 as the contact slips), so q is continuous a
 cone's edge and differentiable everywhere.
 
 Solver. A primal–dual interior-point method (Mehrotra predictor–corrector) with a fixed budget of
-iterations (`Settings.qp_iterations`, 16; 12 already take the mean complementarity gap down about
-six orders of magnitude, to GAP_FLOOR). Rows are scaled so the torque is a force (T_z / r_G) and
-the cost to unit curvature. The Newton system is diag(D) + Ĝᵀ E Ĝ plus one equality, D = z₁/s₁ +
-z₂/s₂ from the weight box: Ĝ has 4 rows, so the Woodbury identity turns each solve into one 5 × 5
+iterations (12 by default: from the start below, half the bench grasps reach GAP_FLOOR within 9 and
+96% within 12; a converged grasp stays put). Rows are scaled so the torque is a force (T_z / r_G)
+and the cost to unit curvature. The Newton system is diag(D) + Ĝᵀ E Ĝ plus one equality, D = z₁/s₁
++ z₂/s₂ from the weight box: Ĝ has 4 rows, so the Woodbury identity turns each solve into one 5 × 5
 system in the rows R = (Ĝ; m) (m the contact mask, the equality's row) with matrix diag(E⁻¹, 0) + R
 D⁻¹ Rᵀ; nothing n × n is ever built. (An OSQP-style ADMM with 150 iterations was tried first: in
 float32 it stalled 1e-4–3e-3 away from active limits.)
@@ -28,15 +28,16 @@ Start. The box centre w = 1 with unit box duals, so every box product s z is σ_
 t just above the violation of w = 1, with the duals of s₃, s₄ centred at the same σ_W and z₅ taking
 the rest of the price κ. (A third of κ on every limit dual made those products 10⁴ times the box's
 and the first step hardly moved; from this start, whose smaller gap also lowers the relative
-GAP_FLOOR, 12 iterations end closer to Clarabel than 16 did.)
+GAP_FLOOR, 12 iterations give a smaller |Δq| p99 against Clarabel than 16 did.)
 
 Cost. On CPU an iteration is bound by memory traffic over the n triangles, so it is written to
 touch few n-vectors: per triangle the state is only the box slacks and duals; one division gives
 D⁻¹, 1/s₁ and 1/s₂; the Gram matrix R D⁻¹ Rᵀ is one product of the 15 precomputed row products with
 D⁻¹; the predictor's right-hand side lies in the span of R (the box terms cancel), and the
 corrector's box part is one vector D⁻¹h whose product with R is the only other sum over R; the
-wrench Ĝw is updated with the Newton step, not recomputed; and sums and step-length maxima over the
-triangles are halving folds (elementwise loops, faster here than XLA CPU's reduce kernels).
+wrench Ĝw is updated with the Newton step (read off the 5 × 5 solution, see `step`), not
+recomputed; and sums and step-length maxima over the triangles are halving folds (elementwise
+loops, faster here than XLA CPU's reduce kernels).
 
 Derivatives. The solver runs under `stop_gradient`; the optimal value is then re-evaluated as the
 Lagrangian at the solver's (W*, λ*), whose gradient with respect to Ĝ and p is the exact derivative
@@ -175,7 +176,7 @@ def solve_weights(
     contact: jax.Array,
     pressure: jax.Array,
     gripper: Gripper,
-    iterations: int = 16,
+    iterations: int = 12,
 ) -> QPSolution:
     """Solve the elastic weight QP of one grasp (see module doc). No gradient flows through it.
 
@@ -255,9 +256,12 @@ def solve_weights(
             c = jnp.concatenate([q[1] - q[0] - h_wt * rhs_t / h_tt - r_y, nu[None]])
             v = solve(gram @ c + box_rhs)
             p = c - v
-            dy = (gram @ p + box_rhs)[:4]
-            d_t = (rhs_t - h_wt * dy) / h_tt
-            ds = jnp.stack([d_t - dy, dy + d_t, d_t])
+            # Woodbury's v = (E Ĝ dw, −dν) gives dy = Ĝ dw without summing over R: an active limit
+            # drives its slack and t to zero together, and then (ds₃, ds₄, dt), written here
+            # without the cancelling dt ∓ dy, need dy to more digits than a sum would give.
+            dy = v[:4] / e
+            coupling = jnp.stack([-(2.0 * sig[1] + sig[2]), 2.0 * sig[0] + sig[2], -h_wt])
+            ds = (rhs_t + coupling * dy) / h_tt
             dz = (r_small - z_small * ds) / s_small
             bound = jnp.max(jnp.maximum(-ds / s_small, -dz / z_small))
             return p, -v[4], dy, ds, dz, bound

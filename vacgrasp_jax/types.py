@@ -84,7 +84,7 @@ class Settings:
       batch_size: grasps evaluated together inside `lax.map` for batched calls.
     """
 
-    qp_iterations: int = struct.field(pytree_node=False, default=16)
+    qp_iterations: int = struct.field(pytree_node=False, default=12)
     max_clusters: int = struct.field(pytree_node=False, default=384)
     max_crossings: int = struct.field(pytree_node=False, default=4096)
     max_samples: int = struct.field(pytree_node=False, default=2048)
