@@ -4,7 +4,7 @@
 
 Runs on whatever JAX device is there (CPU here; on a GPU machine the same command is the GPU
 benchmark, sized to finish in a few minutes). One run: first every object's units are computed
-once to compile (not timed), then timed end to end — host sampling, camera render + patches,
+once to compile (through the same calls, not timed), then timed end to end — host sampling, camera render + patches,
 grasp quality, shard writing — into a temporary dataset, with each stage timed on its own.
 Prints grasps/s, the share of each stage and the projected time for one million grasps.
 """
@@ -61,17 +61,19 @@ def main() -> None:
         f"jax {jax.__version__} on {device.platform} ({device.device_kind}), {len(names)} meshes, {count} grasps, units of {args.unit_size}"
     )
 
-    for object_id in range(len(names)):  # compile (one program per face bucket) and warm caches
-        synth.run([next(u for u in units if u.object_id == object_id)])
-
     stages = {"sample": 0.0, "render+patch": 0.0, "quality": 0.0, "write": 0.0}
     size = args.unit_size
     with tempfile.TemporaryDirectory() as tmp:
         writer = DatasetWriter(
             Path(tmp) / "ds", config_to_dict(config), metadata={"objects": names}
         )
-        start = time.perf_counter()
-        for unit in units:
+        # The first unit of each object compiles (one program per face bucket) and warms caches,
+        # through the very calls that are timed: the timed run starts after the last of them.
+        warm = [next(u for u in units if u.object_id == i) for i in range(len(names))]
+        for timed, unit in [(False, u) for u in warm] + [(True, u) for u in units]:
+            if timed and unit is units[0]:
+                start = time.perf_counter()
+                stages = dict.fromkeys(stages, 0.0)
             mesh = synth.meshes[unit.object_id]
             t0 = time.perf_counter()
             draw = _sample_unit(
@@ -89,7 +91,8 @@ def main() -> None:
             )  # fmt: skip
             t3 = time.perf_counter()
             records = _records(unit, draw, pick[: unit.size], patches, camera_pose, result)
-            writer.write_unit(unit.unit_id, unit.split, records)
+            if timed:
+                writer.write_unit(unit.unit_id, unit.split, records)
             t4 = time.perf_counter()
             for key, dt in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
                 stages[key] += dt
