@@ -7,6 +7,7 @@ every batch has 16 grasps, so the module compiles each kernel once.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -20,7 +21,7 @@ from vacgrasp_jax.meshes import load_folder, to_trimesh
 from vacgrasp_jax.objects import default_objects
 from vacgrasp_jax.pad import pad_layout
 from vacgrasp_jax.projection import project_pad, project_pads, surface_profiles
-from vacgrasp_jax.quality import grasp_quality
+from vacgrasp_jax.quality import _batch_jit, grasp_quality
 from vacgrasp_jax.types import Gripper, Settings
 
 GRIPPER = Gripper()
@@ -28,12 +29,14 @@ SETTINGS = Settings()
 N_GRASPS = 16
 # Limits far too small for any grasp here: every one overflows and is recomputed.
 TINY = Settings(max_clusters=4, max_crossings=32, max_samples=32, fallback_factor=256)
+# A quarter of the default limits: some grasps overflow, and the fallback is the default program.
+QUARTER = Settings(max_clusters=96, max_crossings=1024, max_samples=512, fallback_factor=4)
 
 
-def grasps(mesh, seed: int, cone: float = math.radians(30.0)):
-    """Surface points and approaches within `cone` of the inward normal (16 of each)."""
+def grasps(mesh, seed: int, n: int = N_GRASPS, cone: float = math.radians(30.0)):
+    """`n` surface points and approaches within `cone` of the inward normal."""
     surface = to_trimesh(mesh)
-    points, faces = trimesh.sample.sample_surface(surface, N_GRASPS, seed=seed)
+    points, faces = trimesh.sample.sample_surface(surface, n, seed=seed)
     rng = np.random.default_rng(seed)
     inward = -np.asarray(surface.face_normals)[faces]
     tilt = rng.normal(size=inward.shape) * math.tan(cone) / 2
@@ -129,9 +132,16 @@ def test_batched_projection_equals_single(meshes):
 def test_quality_is_unchanged_by_the_fallback(meshes):
     """`grasp_quality` redoes overflowing grasps at `Settings.fallback()`: same q, no overflow."""
     mesh = meshes["torus"]
-    centers, approaches = grasps(mesh, 11)
+    # One batch (32) for the first pass and for the redone grasps: they share programs.
+    centers, approaches = grasps(mesh, 11, n=SETTINGS.batch_size)
+    assert QUARTER.fallback() == dataclasses.replace(SETTINGS, fallback_factor=1)
+    rolls = jnp.zeros(SETTINGS.batch_size)
+    first_pass = _batch_jit(mesh, centers, approaches, rolls, GRIPPER, QUARTER.fallback(), False)
+    assert not np.any(first_pass.overflow)
+    small = dataclasses.replace(QUARTER, fallback_factor=1)  # what `grasp_quality` runs first
+    assert np.any(_batch_jit(mesh, centers, approaches, rolls, GRIPPER, small, False).overflow)
     expected = grasp_quality(mesh, centers, approaches)
-    recovered = grasp_quality(mesh, centers, approaches, settings=TINY)
+    recovered = grasp_quality(mesh, centers, approaches, settings=QUARTER)
     assert not np.any(expected.overflow) and not np.any(recovered.overflow)
     np.testing.assert_allclose(recovered.q, expected.q, atol=1e-6)
     np.testing.assert_array_equal(recovered.n_contact, expected.n_contact)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -65,11 +67,12 @@ def with_fallback(kernel, mesh, grasps, settings, overflow=lambda r: r.overflow)
     overflowed, usually none or a few, are run again at `settings.fallback()` and put in place. So
     the common program holds one projection kernel, not two, and compiles faster; the larger one
     compiles only when some grasp needs it. Under tracing (the caller's `jit`, `grad`, …) the
-    fallback stays inside the program instead.
+    fallback stays inside the program instead. Programs without a fallback do not depend on
+    `fallback_factor`, so they get it as 1: settings that differ only there share a compile.
     """
     if _tracing(mesh, grasps):
         return kernel(mesh, *grasps, settings, True)
-    result = kernel(mesh, *grasps, settings, False)
+    result = kernel(mesh, *grasps, dataclasses.replace(settings, fallback_factor=1), False)
     redo = np.flatnonzero(np.asarray(overflow(result)))
     if len(redo) and settings.fallback_factor > 1:
         size = _bucket(len(redo), settings.batch_size)
