@@ -126,6 +126,7 @@ def test_same_bytes_with_two_devices(reference, tmp_path):
     assert _files(out) == _files(reference)
 
 
+@pytest.mark.slow  # ~1 min: two subprocess runs; keeps the default suite under 5 minutes
 def test_kill_and_resume_gives_the_same_dataset(reference, tmp_path):
     """kill -9 in the middle of a run, then the same command again: the same bytes, manifest too."""
     config = _toml(tmp_path / "tiny.toml", TINY)
