@@ -25,14 +25,26 @@ def normalize(x: jax.Array, axis: int = -1) -> jax.Array:
 def frame_from_approach(approach: jax.Array, roll: jax.Array | float = 0.0) -> jax.Array:
     """(3, 3) rotation whose rows are the GCS x, y, z axes in WCS.
 
-    z is the approach direction (into the object). The x axis is the world axis least aligned with
-    z, projected onto the pad plane, then turned by `roll` about z: quality is roll-invariant up to
-    discretisation (round pad), the depth patch is not.
+    z is the approach direction (into the object). At roll 0 the frame is the top-down frame
+    (x = world x, y = −world y, z = −world z) carried to z by the smallest rotation that takes −world
+    z to it, then turned by `roll` about z. That frame is smooth in the approach everywhere except
+    straight up (z = +world z, an approach from below the table), where every frame field on the
+    sphere must break (hairy-ball theorem); there x = world x. (An earlier "least aligned world
+    axis" frame switched axes where |z_x| = 0.9 and made the roll jump there.) The quality's default
+    wrench frame is fixed by the contact itself, so q does not depend on the roll; the depth patch
+    does (its x axis is the roll).
     """
     z = normalize(approach)
-    # World x unless z is close to it; the switch only rotates the pad about z.
-    helper = jnp.where(jnp.abs(z[0]) < 0.9, jnp.array([1.0, 0.0, 0.0]), jnp.array([0.0, 1.0, 0.0]))
-    x = normalize(helper - jnp.dot(helper, z) * z)
+    # x = R e_x with R the rotation of −e_z onto z: R e_x = (1 − z_x²/(1 − z_z), −z_x z_y/(1 − z_z), z_x).
+    below = 1.0 - z[2]
+    regular = below > 1e-6
+    inv = 1.0 / jnp.where(regular, below, 1.0)
+    x = jnp.where(
+        regular,
+        jnp.stack([1.0 - z[0] * z[0] * inv, -z[0] * z[1] * inv, z[0]]),
+        jnp.array([1.0, 0.0, 0.0], z.dtype),
+    )
+    x = normalize(x - jnp.dot(x, z) * z)  # exact orthogonality after round-off
     y = jnp.cross(z, x)
     c, s = jnp.cos(roll), jnp.sin(roll)
     return jnp.stack([c * x + s * y, -s * x + c * y, z])
