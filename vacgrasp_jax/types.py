@@ -12,6 +12,8 @@ import math
 import jax
 from flax import struct
 
+WRENCH_FRAMES = ("contact", "pad")
+
 
 @struct.dataclass
 class Gripper:
@@ -29,6 +31,11 @@ class Gripper:
       weight_spread: σ_W, each triangle weight lies in [1 − σ_W, 1 + σ_W] (28).
       profile_step: [m] spacing of the rays cast along each spoke to sample the surface profile.
       infeasible_penalty: κ, weight of the wrench-limit violation in the elastic QP (see `qp`).
+      wrench_frame: the frame the paper's friction terms (18)–(19) and limits (23)–(24) are
+        evaluated in. "contact" (default): x along the net tangential direction of the contact's
+        area-weighted normals, fixed by the contact itself, so q does not depend on the pad's roll
+        (a round pad has none). "pad": the literal reading, the pad frame of the grasp's roll; q
+        then depends on the direction of a tilt in that frame (see `wrench`).
     """
 
     vacuum_radius: float = struct.field(pytree_node=False, default=0.020)
@@ -41,8 +48,13 @@ class Gripper:
     weight_spread: float = struct.field(pytree_node=False, default=0.1)
     profile_step: float = struct.field(pytree_node=False, default=0.001)
     infeasible_penalty: float = struct.field(pytree_node=False, default=10.0)
+    wrench_frame: str = struct.field(pytree_node=False, default="contact")
 
     def __post_init__(self):
+        if self.wrench_frame not in WRENCH_FRAMES:
+            raise ValueError(
+                f"Gripper: invalid wrench_frame={self.wrench_frame!r} (one of {', '.join(WRENCH_FRAMES)})"
+            )
         checks = {
             "vacuum_radius": self.vacuum_radius > 0,
             "pad_radius": self.pad_radius >= self.vacuum_radius,
