@@ -86,8 +86,10 @@ def test_profiles_match_brute_force_ray_casting(meshes):
     """Same hits and heights as casting every ray against every face, on real and embedded meshes."""
     for seed, (name, mesh) in enumerate(meshes.items()):
         centers, approaches = grasps(mesh, seed)
-        heights, hits, overflow = _profiles(mesh, centers, approaches)
-        assert not np.any(overflow), name
+        profiles = _profiles(mesh, centers, approaches)
+        heights, hits = profiles.heights, profiles.hits
+        assert not np.any(profiles.overflow), name
+        assert np.all(np.where(hits, profiles.slope_min <= profiles.slope_max, True)), name
         for i in range(N_GRASPS):
             expected, expected_hit = _brute_force(mesh, centers[i], approaches[i])
             np.testing.assert_array_equal(hits[i], expected_hit, err_msg=f"{name} grasp {i}")

@@ -47,6 +47,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from vacgrasp_jax.geometry import NO_HIT, frame_from_approach
 from vacgrasp_jax.meshes import CLUSTER_SIZE
@@ -64,6 +65,31 @@ _ATAN_COEFFS = (
 )
 # Angular margin of a face's spoke list [rad]: well above the atan error and round-off.
 _ANGLE_MARGIN = 1e-3
+# A profile that ends is continued to where it turns vertical if its circle gets there within this
+# many samples (see `walk_spokes`); the circle's curvature comes from two faceted slopes.
+_TURN_REACH = 4.0
+# Face slopes |dz/dr| are clipped here (faces seen almost edge-on; only compared, never used).
+_MAX_SLOPE = 1e4
+
+
+@struct.dataclass
+class SurfaceProfiles:
+    """Surface profiles of a batch of grasps: the first hit along +z of the rays cast every
+    `profile_step` along each spoke, in GCS.
+
+    Attributes:
+      heights: (B, n_spokes, n_profile) z of the first hit [m], `NO_HIT` where there is none.
+      hits: (B, n_spokes, n_profile) bool.
+      slope_min, slope_max: (B, n_spokes, n_profile) the least and greatest slope dz/dr along the
+        spoke of the faces that give the hit (two where the ray meets their shared edge).
+      overflow: (B,) bool, a candidate list was too short (see `Settings.max_*`).
+    """
+
+    heights: jax.Array
+    hits: jax.Array
+    slope_min: jax.Array
+    slope_max: jax.Array
+    overflow: jax.Array
 
 
 def _rows(x: jax.Array, idx: jax.Array) -> jax.Array:
@@ -191,9 +217,9 @@ def surface_profiles(
     frames: jax.Array,
     gripper: Gripper,
     settings: Settings,
-) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Heights (B, n_spokes, n_profile) of the first hits along each spoke, hit flags, and
-    overflow (B,), for grasps at `centers` (B, 3) with `frames` (B, 3, 3) (rows: GCS axes)."""
+) -> SurfaceProfiles:
+    """The surface profiles along every spoke for grasps at `centers` (B, 3) with `frames`
+    (B, 3, 3) (rows: GCS axes), at the list sizes of `settings`."""
     layout = pad_layout(gripper)
     n_spokes, n_profile = layout.n_spokes, len(layout.profile_radii)
     h, r_g = gripper.band_height, gripper.pad_radius
@@ -293,49 +319,113 @@ def surface_profiles(
     b = centers.shape[0]
     cells = n_spokes * n_profile
     cell = spoke * n_profile + sample + cells * jnp.arange(b, dtype=jnp.int32)[:, None]
-    cell = jnp.where(hit, cell, b * cells)
+    cell = jnp.where(hit, cell, b * cells).reshape(-1)
     heights = jnp.full(b * cells, NO_HIT, dtype)
-    heights = heights.at[cell.reshape(-1)].min(jnp.where(hit, z, NO_HIT).reshape(-1), mode="drop")
-    heights = heights.reshape(b, n_spokes, n_profile)
-    overflow = overflow_faces | overflow_crossings | overflow_samples
-    return heights, heights < NO_HIT, overflow
+    heights = heights.at[cell].min(jnp.where(hit, z, NO_HIT).reshape(-1), mode="drop")
+
+    # The slope along the spoke, dz/dr, of the face(s) that gave each sample its height (both
+    # faces where a sample lies on their shared edge), for the cliff test of `walk_spokes`.
+    # Bookkeeping for a boolean test: no gradients.
+    a_x, a_y, a_z, b_x, b_y, b_z, c_x, c_y, c_z, z, twice_area = jax.lax.stop_gradient(
+        (a_x, a_y, a_z, b_x, b_y, b_z, c_x, c_y, c_z, z, twice_area)
+    )
+    inv = 1.0 / jnp.where(twice_area != 0, twice_area, 1.0)
+    grad_x = _cross2(b_z - a_z, b_y - a_y, c_z - a_z, c_y - a_y) * inv
+    grad_y = _cross2(b_x - a_x, b_z - a_z, c_x - a_x, c_z - a_z) * inv
+    slope = jnp.clip(grad_x * cos[spoke] + grad_y * sin[spoke], -_MAX_SLOPE, _MAX_SLOPE)
+    lowest = hit.reshape(-1) & (z.reshape(-1) == jax.lax.stop_gradient(heights)[cell])
+    winner = jnp.where(lowest, cell, b * cells)
+    slope = slope.reshape(-1)
+    slope_min = jnp.full(b * cells, _MAX_SLOPE, dtype).at[winner].min(slope, mode="drop")
+    slope_max = jnp.full(b * cells, -_MAX_SLOPE, dtype).at[winner].max(slope, mode="drop")
+    shape = (b, n_spokes, n_profile)
+    heights = heights.reshape(shape)
+    return SurfaceProfiles(
+        heights=heights,
+        hits=heights < NO_HIT,
+        slope_min=slope_min.reshape(shape),
+        slope_max=slope_max.reshape(shape),
+        overflow=overflow_faces | overflow_crossings | overflow_samples,
+    )
 
 
-def walk_spokes(
-    heights: jax.Array, hits: jax.Array, gripper: Gripper
-) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Place the rings on each spoke's profile by arc length (restrictions (2)–(7), see module doc).
+def walk_spokes(profiles: SurfaceProfiles, gripper: Gripper) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Place the rings on each spoke's profile by arc length (restrictions (2)–(7), see module doc),
+    for one grasp (`profiles` without the batch axis).
 
     Returns ring radii and heights (n_spokes, n_rings) [m] and their contact flags.
     """
     layout = pad_layout(gripper)
     step = float(layout.profile_radii[1] - layout.profile_radii[0])
+    heights, hits = profiles.heights, profiles.hits
     h0 = heights[:, :1]
     in_band = hits & (jnp.abs(heights - h0) <= gripper.band_height)
+    # A cliff is a jump the surface's slopes do not explain: on a continuous profile the rise
+    # between two samples is δ times a slope between the hit faces' slopes at its ends (the mean
+    # value theorem, where the slope changes monotonically between them), so only a jump of more
+    # than one link Δd (7) beyond that interval ends contact. The test does not depend on δ: as δ
+    # shrinks it tends to "the profile is discontinuous by more than Δd".
     rise = jnp.diff(heights, axis=1)
-    cliff_rise = float(np.sqrt(gripper.link_step**2 - step**2))
-    bridgeable = jnp.concatenate([jnp.ones_like(h0, bool), jnp.abs(rise) <= cliff_rise], axis=1)
+    low = step * jnp.minimum(profiles.slope_min[:, :-1], profiles.slope_min[:, 1:])
+    high = step * jnp.maximum(profiles.slope_max[:, :-1], profiles.slope_max[:, 1:])
+    tol = gripper.link_step
+    smooth = (rise >= low - tol) & (rise <= high + tol)
+    bridgeable = jnp.concatenate([jnp.ones_like(h0, bool), smooth], axis=1)
     on_surface = jnp.cumprod(in_band & bridgeable, axis=1).astype(bool)
+
+    # Where contact ends at a miss or a cliff just after the profile steepened, the surface may go
+    # on to turn vertical before the next sample (a sphere's or a cylinder's silhouette): the arc
+    # to there grows like √(δR), so cutting contact at the last sample would converge only as √δ.
+    # The profile is continued along a circle from the last hit, tangent to its face, to where it
+    # turns vertical: its curvature is the turn of the last two hit slopes (the hit faces' dz/dr),
+    # and since the next sample missed the surface, the turn is put no further out than that
+    # sample. Only a profile that visibly turns (its circle vertical within `_TURN_REACH` samples)
+    # is continued; a sharp edge, whose slope does not turn, gets nothing. The continuation is one
+    # more profile sample at the turn, reached by the circle's arc.
+    n_on = jnp.sum(on_surface, axis=1)
+    last = jnp.maximum(n_on - 1, 1)[:, None]
+    take = lambda x, k: jnp.take_along_axis(x, k, axis=1)[:, 0]  # noqa: E731
+    slopes = 0.5 * (profiles.slope_min + profiles.slope_max)
+    h_last, h_before = take(heights, last), take(heights, last - 1)
+    angle = jnp.arctan(take(slopes, last))
+    turn = angle - jnp.arctan(take(slopes, last - 1))
+    curvature = turn / jnp.sqrt(step**2 + (h_last - h_before) ** 2)
+    inv = 1.0 / jnp.where(curvature > 0, curvature, 1.0)
+    rise_to_turn = 1.0 - jnp.sin(angle)
+    extent = rise_to_turn * inv
+    n_profile = heights.shape[1]
+    turns = (n_on >= 2) & (n_on < n_profile) & (curvature > 0) & (extent <= _TURN_REACH * step)
+    extent = jnp.minimum(extent, step)
+    inv = extent / jnp.maximum(rise_to_turn, 1e-6)  # the circle's radius
+    drop = jnp.cos(angle) * inv
+    turns = turns & (jnp.abs(h_last + drop - h0[:, 0]) <= gripper.band_height)
+    turns = jax.lax.stop_gradient(turns)
+    at_turn = turns[:, None] & (jnp.arange(n_profile) == n_on[:, None])
+    radii = jnp.asarray(layout.profile_radii, heights.dtype)
+    radii = jnp.where(at_turn, (take(radii[None].repeat(heights.shape[0], 0), last) + extent)[:, None], radii)
+    heights = jnp.where(at_turn, (h_last + drop)[:, None], heights)
+    on_surface = on_surface | at_turn
 
     # Beyond the contact part the profile is meaningless: freeze it so lengths stay finite.
     clean = jnp.where(on_surface, heights, 0.0)
     clean_rise = jnp.where(on_surface[:, 1:], jnp.diff(clean, axis=1), 0.0)
-    segment = jnp.sqrt(step**2 + clean_rise**2)
+    segment = jnp.sqrt(jnp.diff(radii, axis=1) ** 2 + clean_rise**2)
+    # The turn's segment is the circle's arc, not its chord.
+    segment = jnp.where(at_turn[:, 1:], ((0.5 * math.pi - angle) * inv)[:, None], segment)
     arc = jnp.concatenate([jnp.zeros_like(h0), jnp.cumsum(segment, axis=1)], axis=1)
     reach = jnp.where(on_surface[:, 0], jnp.max(jnp.where(on_surface, arc, 0.0), axis=1), -1.0)
 
     rings = jnp.asarray(layout.ring_arcs)
-    n_profile = heights.shape[1]
 
-    def place(arc_s, clean_s, segment_s):
+    def place(arc_s, clean_s, segment_s, radii_s):
         # searchsorted(side="right") as a count: 13 × 26 compares vectorise, a binary search not.
         j = jnp.clip(jnp.sum(arc_s[None, :] <= rings[:, None], axis=1) - 1, 0, n_profile - 2)
         frac = jnp.clip((rings - arc_s[j]) / segment_s[j], 0.0, 1.0)
-        radius = (j + frac) * step
+        radius = radii_s[j] + frac * (radii_s[j + 1] - radii_s[j])
         height = clean_s[j] + frac * (clean_s[j + 1] - clean_s[j])
         return radius, height
 
-    radius, height = jax.vmap(place)(arc, clean, segment)
+    radius, height = jax.vmap(place)(arc, clean, segment, radii)
     contact = rings[None, :] <= reach[:, None] + 1e-3 * step
     return radius, height, contact
 
@@ -352,8 +442,9 @@ def _pads(
     layout = pad_layout(gripper)
     centers = jnp.asarray(centers, float)
     frames = jax.vmap(frame_from_approach)(jnp.asarray(approaches, float), rolls)
-    heights, hits, overflow = surface_profiles(mesh, centers, frames, gripper, settings)
-    radius, height, contact = jax.vmap(walk_spokes, in_axes=(0, 0, None))(heights, hits, gripper)
+    profiles = surface_profiles(mesh, centers, frames, gripper, settings)
+    heights, hits, overflow = profiles.heights, profiles.hits, profiles.overflow
+    radius, height, contact = jax.vmap(walk_spokes, in_axes=(0, None))(profiles, gripper)
 
     angles = jnp.asarray(layout.spoke_angles)[:, None]
     ring_xyz = jnp.stack([radius * jnp.cos(angles), radius * jnp.sin(angles), height], axis=-1)
