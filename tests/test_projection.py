@@ -52,7 +52,7 @@ def meshes(request):
         folder = request.getfixturevalue("ycb_fixture_dir")
     except pytest.skip.Exception:
         return found  # the embedded objects alone
-    return found | dict(sorted(load_folder(folder).items())[:4])
+    return found | dict(sorted(load_folder(folder, budget=False).items())[:4])
 
 
 @jax.jit
@@ -136,7 +136,7 @@ def test_quality_is_unchanged_by_the_fallback(meshes):
     mesh = meshes["torus"]
     # One batch (32) for the first pass and for the redone grasps: they share programs.
     centers, approaches = grasps(mesh, 11, n=SETTINGS.batch_size)
-    assert QUARTER.fallback() == dataclasses.replace(SETTINGS, fallback_factor=1)
+    assert QUARTER.fallback() == dataclasses.replace(SETTINGS.for_mesh(mesh), fallback_factor=1)
     rolls = jnp.zeros(SETTINGS.batch_size)
     first_pass = _batch_jit(mesh, centers, approaches, rolls, GRIPPER, QUARTER.fallback(), False)
     assert not np.any(first_pass.overflow)

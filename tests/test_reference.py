@@ -103,7 +103,7 @@ def embedded_rows() -> dict:
 
 @pytest.fixture(scope="module")
 def ycb_rows(ycb_fixture_dir) -> dict:
-    return compare(load_folder(ycb_fixture_dir))
+    return compare(load_folder(ycb_fixture_dir, budget=False))
 
 
 def test_jax_matches_clarabel_on_random_grasps(ycb_rows, embedded_rows):

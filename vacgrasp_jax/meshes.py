@@ -106,7 +106,7 @@ def mesh_from_arrays(
     return _pack(vertices[faces])
 
 
-def load_mesh(path: str | Path, units: str = "m") -> Mesh:
+def load_mesh(path: str | Path, units: str = "m", budget: bool = True) -> Mesh:
     """Load any mesh file trimesh reads (obj, stl, ply, off, glb, ...) into a `Mesh` [m].
 
     A scene with several geometries is concatenated with its transforms applied.
@@ -114,16 +114,25 @@ def load_mesh(path: str | Path, units: str = "m") -> Mesh:
     Args:
       path: mesh file.
       units: "m" or "mm", the unit of the file's coordinates.
+      budget: measure the projection's list sizes for this mesh (`budget.with_budget`, ~0.4 s
+        after a first compile); without, the mesh uses `types.DEFAULT_LIMITS`.
 
     Raises:
       MeshError: missing or unreadable file, a file with no triangle mesh in it, or any failure of
         `mesh_from_arrays`'s validation.
     """
     vertices, faces = _read_arrays(Path(path))
-    return mesh_from_arrays(vertices, faces, units=units, name=str(path))
+    mesh = mesh_from_arrays(vertices, faces, units=units, name=str(path))
+    if budget:
+        from vacgrasp_jax.budget import with_budget
+
+        mesh = with_budget(mesh)
+    return mesh
 
 
-def load_folder(path: str | Path, units: str = "m", on_error: str = "raise") -> dict[str, Mesh]:
+def load_folder(
+    path: str | Path, units: str = "m", on_error: str = "raise", budget: bool = True
+) -> dict[str, Mesh]:
     """Load every mesh in a folder, ordered by name.
 
     Two layouts are recognised (and may be mixed):
@@ -137,6 +146,7 @@ def load_folder(path: str | Path, units: str = "m", on_error: str = "raise") -> 
       units: "m" or "mm", applied to every file.
       on_error: "raise" re-raises the first file's MeshError; "skip" warns (MeshWarning naming the
         file) and goes on.
+      budget: measure each mesh's list sizes (see `load_mesh`).
 
     Returns:
       name -> `Mesh`, sorted by name.
@@ -159,7 +169,7 @@ def load_folder(path: str | Path, units: str = "m", on_error: str = "raise") -> 
     meshes = {}
     for name, file in sorted(files.items()):
         try:
-            meshes[name] = load_mesh(file, units=units)
+            meshes[name] = load_mesh(file, units=units, budget=budget)
         except MeshError as error:
             if on_error == "raise":
                 raise
@@ -190,6 +200,7 @@ def pose_mesh(mesh: Mesh, pose: jax.Array) -> Mesh:
         cluster_radii=jnp.where(
             mesh.cluster_radii >= 0, mesh.cluster_radii * scale, mesh.cluster_radii
         ),
+        budget=mesh.budget,
     )
 
 

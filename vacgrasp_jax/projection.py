@@ -82,13 +82,16 @@ class SurfaceProfiles:
       hits: (B, n_spokes, n_profile) bool.
       slope_min, slope_max: (B, n_spokes, n_profile) the least and greatest slope dz/dr along the
         spoke of the faces that give the hit (two where the ray meets their shared edge).
-      overflow: (B,) bool, a candidate list was too short (see `Settings.max_*`).
+      demand: (B, 3) int, the sizes the cluster, crossing and sample lists needed (the last two
+        only counted as far as the earlier lists reached); see `Settings.max_*`.
+      overflow: (B,) bool, a list was too short: some demand exceeds its limit.
     """
 
     heights: jax.Array
     hits: jax.Array
     slope_min: jax.Array
     slope_max: jax.Array
+    demand: jax.Array
     overflow: jax.Array
 
 
@@ -100,7 +103,7 @@ def _rows(x: jax.Array, idx: jax.Array) -> jax.Array:
 
 def _first_indices(mask: jax.Array, size: int, block: int = 16):
     """Per grasp, the indices of the first `size` True entries of `mask` (B, n), their validity,
-    and whether any were dropped.
+    and the number of True entries (B,) (more than `size`: some were dropped).
 
     Running counts of blocks of 16, then the k-th entry's block by counting blocks whose running
     count falls short of k, then its place inside the block: no scatter, no per-entry running count.
@@ -117,14 +120,15 @@ def _first_indices(mask: jax.Array, size: int, block: int = 16):
     inside = jnp.cumsum(_rows(blocks, which), axis=2) < rank[..., None]
     total = running[:, -1]
     idx = jnp.minimum(which * block + jnp.sum(inside, axis=2), n - 1)
-    return idx, k[None] <= total[:, None], total > size
+    return idx, k[None] <= total[:, None], total
 
 
 def _expand(counts: jax.Array, payload: jax.Array, payload_bits: int, size: int):
     """Per grasp, lay items with `counts` (B, n) out in `size` slots, item after item.
 
     Returns each slot's item, that item's `payload` (B, n) (ints below 2**payload_bits), the slot's
-    rank within its item, the slots' validity, and whether some did not fit (B,). Each item with
+    rank within its item, the slots' validity, and the slots needed (B,) (more than `size`: some
+    did not fit). Each item with
     a count writes (item, payload) into its first slot (a scatter-max) and a running max fills the
     rest: cheaper on CPU than a binary search per slot, and the payload rides along.
     """
@@ -142,7 +146,7 @@ def _expand(counts: jax.Array, payload: jax.Array, payload_bits: int, size: int)
     rank = jnp.arange(size, dtype=jnp.int32) - _rows(starts, item)
     total = ends[:, -1:]
     valid = jnp.arange(size) < total
-    return item, packed & ((1 << payload_bits) - 1), rank, valid, total[:, 0] > size
+    return item, packed & ((1 << payload_bits) - 1), rank, valid, total[:, 0]
 
 
 def _atan2(y: jax.Array, x: jax.Array) -> jax.Array:
@@ -188,7 +192,7 @@ def cull_faces(
     """The faces of the clusters near each pad.
 
     Returns their indices in `mesh` (B, n) with n = 16 `max_clusters`, their validity (B, n), and
-    whether clusters were dropped (B,).
+    the number of clusters near the pad (B,) (more than `max_clusters`: some were dropped).
     """
     spheres = jnp.broadcast_to(
         mesh.cluster_centers.T[:, None], (3, centers.shape[0], len(mesh.cluster_radii))
@@ -201,14 +205,14 @@ def cull_faces(
         & (jnp.abs(z) <= gripper.band_height + radii)
     )
     n_clusters = radii.shape[0]
-    idx, ok, overflow = _first_indices(near, min(max_clusters, n_clusters))
+    idx, ok, n_near = _first_indices(near, min(max_clusters, n_clusters))
     ids = (idx[..., None] * CLUSTER_SIZE + jnp.arange(CLUSTER_SIZE, dtype=idx.dtype)).reshape(
         idx.shape[0], -1
     )
     valid = (mesh.valid[ids.reshape(idx.shape + (CLUSTER_SIZE,))] & ok[..., None]).reshape(
         ids.shape
     )
-    return ids, valid, overflow
+    return ids, valid, n_near
 
 
 def surface_profiles(
@@ -220,6 +224,7 @@ def surface_profiles(
 ) -> SurfaceProfiles:
     """The surface profiles along every spoke for grasps at `centers` (B, 3) with `frames`
     (B, 3, 3) (rows: GCS axes), at the list sizes of `settings`."""
+    settings = settings.for_mesh(mesh)
     layout = pad_layout(gripper)
     n_spokes, n_profile = layout.n_spokes, len(layout.profile_radii)
     h, r_g = gripper.band_height, gripper.pad_radius
@@ -227,7 +232,7 @@ def surface_profiles(
     dtype = mesh.triangles.dtype
     cos = jnp.asarray(np.cos(layout.spoke_angles), dtype)
     sin = jnp.asarray(np.sin(layout.spoke_angles), dtype)
-    ids, valid, overflow_faces = cull_faces(mesh, centers, frames, gripper, settings.max_clusters)
+    ids, valid, n_clusters = cull_faces(mesh, centers, frames, gripper, settings.max_clusters)
     # The lists are integer bookkeeping: built without gradients, which reach only the heights.
     fixed = jax.lax.stop_gradient((centers, frames))
     ax, ay, az, bx, by, bz, cx, cy, cz = _faces_in_gcs(mesh, ids, *fixed)
@@ -272,7 +277,7 @@ def surface_profiles(
     )
     first = first % n_spokes
     spoke_bits = (n_spokes - 1).bit_length()
-    face, first, rank, crossing, overflow_crossings = _expand(
+    face, first, rank, crossing, n_crossings = _expand(
         jnp.where(usable, n_crossed, 0), first, spoke_bits, settings.max_crossings
     )
 
@@ -296,7 +301,7 @@ def surface_profiles(
     hi = jnp.minimum(jnp.floor(t_max / step + 1e-3), n_profile - 1).astype(jnp.int32)
     n_inside = jnp.where(empty, 0, jnp.maximum(hi - lo + 1, 0))
     payload = (spoke << (n_profile - 1).bit_length()) | lo
-    pair, payload, rank, sampled, overflow_samples = _expand(
+    pair, payload, rank, sampled, n_samples = _expand(
         n_inside, payload, spoke_bits + (n_profile - 1).bit_length(), settings.max_samples
     )
 
@@ -340,12 +345,15 @@ def surface_profiles(
     slope_max = jnp.full(b * cells, -_MAX_SLOPE, dtype).at[winner].max(slope, mode="drop")
     shape = (b, n_spokes, n_profile)
     heights = heights.reshape(shape)
+    demand = jnp.stack([n_clusters, n_crossings, n_samples], axis=1)
+    limits = (settings.max_clusters, settings.max_crossings, settings.max_samples)
     return SurfaceProfiles(
         heights=heights,
         hits=heights < NO_HIT,
         slope_min=slope_min.reshape(shape),
         slope_max=slope_max.reshape(shape),
-        overflow=overflow_faces | overflow_crossings | overflow_samples,
+        demand=demand,
+        overflow=jnp.any(demand > jnp.array(limits, jnp.int32), axis=1),
     )
 
 
@@ -492,6 +500,7 @@ def project_pads(
     overflowed are recomputed one by one at `settings.fallback()`, inside the program (which then
     holds both kernels); without, `overflow` marks them for the caller to redo.
     """
+    settings = settings.for_mesh(mesh)
     pads = _pads(mesh, centers, approaches, rolls, gripper, settings)
     if not fallback or settings.fallback_factor == 1:
         return pads

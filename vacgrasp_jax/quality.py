@@ -70,6 +70,7 @@ def with_fallback(kernel, mesh, grasps, settings, overflow=lambda r: r.overflow)
     fallback stays inside the program instead. Programs without a fallback do not depend on
     `fallback_factor`, so they get it as 1: settings that differ only there share a compile.
     """
+    settings = settings.for_mesh(mesh)
     if _tracing(mesh, grasps):
         return kernel(mesh, *grasps, settings, True)
     result = kernel(mesh, *grasps, dataclasses.replace(settings, fallback_factor=1), False)
@@ -218,6 +219,7 @@ def grasp_details(
 ) -> GraspDetails:
     """All intermediate stages of one grasp: pad in contact, triangles, G, W, and the result."""
     grasp = tuple(jnp.asarray(x, float) for x in (center, approach, roll))
+    settings = settings.for_mesh(mesh)
     if _tracing(mesh, grasp):
         return _details_jit(mesh, *grasp, gripper, settings, fallback=True)
     details = _details_jit(mesh, *grasp, gripper, settings, fallback=False)

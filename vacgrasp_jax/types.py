@@ -82,6 +82,10 @@ class Gripper:
         return math.pi * self.vacuum_radius**2
 
 
+# List sizes (clusters, crossings, samples) where neither `Settings` nor the mesh's budget give them.
+DEFAULT_LIMITS = (384, 4096, 2048)
+
+
 @struct.dataclass
 class Settings:
     """Numerical settings of the JAX kernels (not physics).
@@ -91,26 +95,42 @@ class Settings:
       max_clusters: face clusters (16 faces each) kept per grasp after culling to the pad's cylinder.
       max_crossings: (face, spoke) crossings listed per grasp (see `projection`).
       max_samples: (face, profile sample) pairs ray-tested per grasp.
+        The three list sizes default to None: sized from the mesh (`Mesh.budget`, measured when a
+        mesh file is loaded, see `budget`), else `DEFAULT_LIMITS`. A number given here wins.
       fallback_factor: a grasp that overflows one of the three limits is recomputed with all of them
         this many times larger; only if that overflows too is `overflow` set.
       batch_size: grasps evaluated together inside `lax.map` for batched calls.
     """
 
     qp_iterations: int = struct.field(pytree_node=False, default=12)
-    max_clusters: int = struct.field(pytree_node=False, default=384)
-    max_crossings: int = struct.field(pytree_node=False, default=4096)
-    max_samples: int = struct.field(pytree_node=False, default=2048)
+    max_clusters: int | None = struct.field(pytree_node=False, default=None)
+    max_crossings: int | None = struct.field(pytree_node=False, default=None)
+    max_samples: int | None = struct.field(pytree_node=False, default=None)
     fallback_factor: int = struct.field(pytree_node=False, default=4)
     batch_size: int = struct.field(pytree_node=False, default=32)
 
+    def for_mesh(self, mesh: Mesh) -> Settings:
+        """These settings with every list size given: from here, else `mesh.budget`, else the
+        defaults."""
+        sizes = mesh.budget or DEFAULT_LIMITS
+        names = ("max_clusters", "max_crossings", "max_samples")
+        return dataclasses.replace(
+            self, **{n: getattr(self, n) or size for n, size in zip(names, sizes)}
+        )
+
     def fallback(self) -> Settings:
-        """The settings a grasp that overflowed is recomputed with: limits × `fallback_factor`."""
+        """The settings a grasp that overflowed is recomputed with: limits × `fallback_factor`
+        (list sizes not given are taken as `DEFAULT_LIMITS`; see `for_mesh`)."""
         k = self.fallback_factor
+        clusters, crossings, samples = (
+            getattr(self, n) or d
+            for n, d in zip(("max_clusters", "max_crossings", "max_samples"), DEFAULT_LIMITS)
+        )
         return dataclasses.replace(
             self,
-            max_clusters=k * self.max_clusters,
-            max_crossings=k * self.max_crossings,
-            max_samples=k * self.max_samples,
+            max_clusters=k * clusters,
+            max_crossings=k * crossings,
+            max_samples=k * samples,
             fallback_factor=1,
         )
 
@@ -124,6 +144,8 @@ class Settings:
             "batch_size",
         ):
             value = getattr(self, name)
+            if value is None and name.startswith("max_"):
+                continue
             if not (isinstance(value, int) and value >= 1):
                 raise ValueError(f"Settings: invalid {name}={value!r}")
 
@@ -140,6 +162,8 @@ class Mesh:
       cluster_centers: (n_faces // 16, 3) sphere centres of blocks of 16 consecutive faces
         (faces are stored in the leaf order of a median-split tree, so blocks are compact) [m].
       cluster_radii: (n_faces // 16,) their radii [m], negative for all-padding blocks.
+      budget: static (clusters, crossings, samples) list sizes the projection needs on this mesh
+        (powers of two, measured by `budget.with_budget`), or None for `DEFAULT_LIMITS`.
     """
 
     triangles: jax.Array
@@ -148,6 +172,7 @@ class Mesh:
     radii: jax.Array
     cluster_centers: jax.Array
     cluster_radii: jax.Array
+    budget: tuple[int, int, int] | None = struct.field(pytree_node=False, default=None)
 
     @property
     def n_faces(self) -> int:

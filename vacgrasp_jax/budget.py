@@ -1,0 +1,100 @@
+"""List sizes per mesh: how much of the projection's static lists a mesh's grasps need.
+
+The projection (`projection`) lists, per grasp, the face clusters near the pad, the (face, spoke)
+crossings and the (face, profile sample) pairs, in lists of static size. What they need is set by
+the face density within the pad's reach: a 5 cm Duplo brick scanned with 16k faces puts its whole
+mesh inside the pad's cylinder, a cracker box of the same face count a fraction of it. Global sizes
+either overflow on small dense meshes (every overflowing grasp is computed again, 4× larger) or
+waste work on large sparse ones. `with_budget` measures the demand of a mesh once, when it is
+loaded: the list sizes of `probe_grasps` random grasps (approach within 30° of the inward normal,
+wider than the usual 15–20° sampling cones), at generous limits, by the projection kernel itself.
+Each size is the largest demand seen with a margin, rounded up to a power of two, so that meshes
+still share compiles (one program per face bucket and budget).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vacgrasp_jax.geometry import frame_from_approach
+from vacgrasp_jax.projection import surface_profiles
+from vacgrasp_jax.types import DEFAULT_LIMITS, Gripper, Mesh, Settings
+
+# The probe's grasps and its margin over the largest demand it saw.
+PROBE_GRASPS = 64
+PROBE_CONE = math.radians(30.0)
+MARGIN = 1.25
+# Smallest list sizes (a small, coarse mesh still needs room for one layer of samples).
+FLOOR = (16, 256, 1024)
+
+
+@functools.partial(jax.jit, static_argnames=("gripper", "settings"))
+def _demand(mesh, centers, approaches, gripper, settings):
+    frames = jax.vmap(frame_from_approach)(approaches)
+    return surface_profiles(mesh, centers, frames, gripper, settings).demand
+
+
+def measure_demand(
+    mesh: Mesh,
+    centers: np.ndarray,
+    approaches: np.ndarray,
+    gripper: Gripper = Gripper(),
+) -> np.ndarray:
+    """(B, 3) the cluster, crossing and sample list sizes the grasps need, counted at 16× the
+    default limits (a count beyond those is a lower bound)."""
+    probe = Settings(fallback_factor=16).fallback()
+    return np.asarray(
+        _demand(mesh, jnp.asarray(centers, jnp.float32), jnp.asarray(approaches, jnp.float32),
+                gripper, probe)
+    )
+
+
+def budget_from_demand(demand: np.ndarray, n_clusters: int) -> tuple[int, int, int]:
+    """List sizes from measured demands (B, 3): the largest × `MARGIN`, rounded up to a power of
+    two, at least `FLOOR`; clusters at most the mesh's `n_clusters`."""
+    sizes = []
+    for column, floor in zip(np.asarray(demand).T, FLOOR):
+        need = max(int(math.ceil(float(column.max()) * MARGIN)), floor)
+        sizes.append(1 << (need - 1).bit_length())
+    sizes[0] = min(sizes[0], 1 << (n_clusters - 1).bit_length())
+    return tuple(sizes)
+
+
+def with_budget(
+    mesh: Mesh,
+    gripper: Gripper = Gripper(),
+    *,
+    scale: float = 1.0,
+    n_grasps: int = PROBE_GRASPS,
+    seed: int = 0,
+) -> Mesh:
+    """`mesh` with `budget` measured for `gripper` (see the module doc).
+
+    Args:
+      mesh: the object [m].
+      gripper: the pad the lists are sized for (another pad still works: grasps that overflow
+        are computed again at larger limits, see `Settings.fallback`).
+      scale: the smallest uniform rescaling the mesh will be used at (denser then), e.g. the lower
+        end of a synthesis config's `scene.scale`.
+      n_grasps: probe grasps.
+      seed: their random seed.
+    """
+    from vacgrasp_jax.meshes import pose_mesh, to_trimesh
+    from vacgrasp_jax.sampling import sample_surface_grasps
+
+    probe = mesh if scale == 1.0 else pose_mesh(mesh, np.diag([scale, scale, scale, 1.0]))
+    centers, approaches = sample_surface_grasps(
+        to_trimesh(probe), n_grasps, seed=seed, cone_angle=PROBE_CONE
+    )
+    demand = measure_demand(probe, centers, approaches, gripper)
+    n_clusters = int(np.sum(np.asarray(mesh.cluster_radii) >= 0))
+    return dataclasses.replace(mesh, budget=budget_from_demand(demand, max(n_clusters, 1)))
+
+
+__all__ = ["DEFAULT_LIMITS", "budget_from_demand", "measure_demand", "with_budget"]
