@@ -9,6 +9,11 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
+# The CLI tests run `main` in-process, and `main` turns on JAX's persistent compile cache in the
+# user's cache folder for the whole process; the suite stays hermetic unless asked
+# (VACGRASP_CACHE=on shares the cache). Subprocesses inherit the setting.
+os.environ.setdefault("VACGRASP_CACHE", "off")
+
 
 def shared_meshes_dir() -> Path:
     """`$VACGRASP_MESHES`, else `../shared/meshes` beside the repository."""

@@ -1,5 +1,6 @@
 """vacgrasp_jax: differentiable grasp quality of a soft vacuum gripper, in JAX."""
 
+from vacgrasp_jax.cache import enable_compilation_cache
 from vacgrasp_jax.camera import (
     Camera,
     Observation,
@@ -78,6 +79,7 @@ __all__ = [
     "default_objects",
     "depth_to_points",
     "describe",
+    "enable_compilation_cache",
     "empty_patch",
     "grasp_details",
     "grasp_matrix",
