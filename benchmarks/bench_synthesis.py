@@ -71,7 +71,7 @@ def main() -> None:
         # through the very calls that are timed: the timed run starts after the last of them.
         warm = [next(u for u in units if u.object_id == i) for i in range(len(names))]
         for timed, unit in [(False, u) for u in warm] + [(True, u) for u in units]:
-            if timed and unit is units[0]:
+            if timed and unit == units[0]:
                 start = time.perf_counter()
                 stages = dict.fromkeys(stages, 0.0)
             mesh = synth.meshes[unit.object_id]

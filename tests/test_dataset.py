@@ -257,6 +257,25 @@ def test_rewriting_a_finished_unit(tmp_path: Path):
             writer.write_unit(-1, "train", make_records(1, 5))
 
 
+def test_finish_checks_the_plan_without_listing_it(tmp_path: Path):
+    """`finish(expected_units=...)` with a set or range asks for membership and length only: a
+    plan of 10¹² units is checked at once (the units done bound the work, not the plan)."""
+    with DatasetWriter(tmp_path / "ds", CONFIG, flush_seconds=0) as writer:
+        for unit in (0, 1, 2, 7):
+            writer.write_unit(unit, "train", make_records(unit, 3))
+        start = time.perf_counter()
+        with pytest.raises(DatasetError, match=r"999999999996 missing unit\(s\): 3, 4, 5, 6, 8,"):
+            writer.finish(expected_units=range(10**12))
+        with pytest.raises(DatasetError, match=r"1 unplanned unit\(s\): 7$"):
+            writer.finish(expected_units=range(3))
+        assert time.perf_counter() - start < 1.0
+        # Other collections are copied first, as before: duplicates and order do not matter.
+        with pytest.raises(DatasetError, match=r"2 missing unit\(s\): 3, 4$"):
+            writer.finish(expected_units=[4, 7, 3, 0, 1, 2, 2])
+        totals = writer.finish(expected_units={0, 1, 2, 7})
+    assert totals["units"] == 4 and totals["records"] == 12
+
+
 def test_different_config_is_refused(tmp_path: Path, reference: Path):
     path = tmp_path / "ds"
     write_plan(path)

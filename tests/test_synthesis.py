@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -79,6 +80,106 @@ def test_plan_is_object_wise_and_seeds_are_independent(tiny_config):
     split = split_objects([f"o{i}" for i in range(10)], cfg)
     assert sum(v == "test" for v in split.values()) == 3
     assert split == split_objects([f"o{i}" for i in range(10)], cfg)
+
+
+def test_plan_is_lazy_at_any_size():
+    """10¹¹ grasps are 3.9·10⁸ units: planned at once, each unit made when asked for."""
+    cfg = config_from_dict({"seed": 3, "grasps": {"count": 10**11}})
+    names = [f"o{i}" for i in range(17)]
+    start = time.perf_counter()
+    plan = plan_units(names, cfg)
+    last = plan[-1]
+    assert len(plan) == len(plan.ids) == sum(-(-c // 256) for c in plan.counts) > 3 * 10**8
+    assert plan.n_grasps == 10**11 and last.object_id == 16 and last.size == plan.counts[16] % 256
+    assert plan.get(last.unit_id) == last and last.unit_id in plan.ids and last in plan
+    assert plan.get(last.unit_id + 1) is None and last.unit_id + 1 not in plan.ids
+    assert last.seed == unit_seed(3, 16, last.chunk)
+    assert [u.unit_id for u in plan[:3]] == list(itertools.islice(plan.ids, 3)) == [0, 1, 2]
+    assert plan.grasps_of([0, 1, last.unit_id, -1]) == 512 + last.size
+    assert time.perf_counter() - start < 1.0
+
+
+def _size_for_cli(tmp_path: Path, **overrides) -> Path:
+    return _toml(tmp_path / "tiny.toml", {**TINY, "grasps": {**TINY["grasps"], **overrides}})
+
+
+def test_absurd_run_is_refused_at_once(tmp_path, capsys, monkeypatch):
+    """10¹¹ grasps (~711 TB): one error line naming the size and the free space, within seconds,
+    before any mesh is loaded or anything is written."""
+    from vacgrasp_jax import synthesis
+    from vacgrasp_jax.cli import main
+
+    def no_meshes(config):
+        raise AssertionError("meshes were loaded")
+
+    monkeypatch.setattr(synthesis, "load_objects", no_meshes)
+    config = _size_for_cli(tmp_path, count=10**11, unit_size=256)
+    out = tmp_path / "new" / "ds"
+    start = time.perf_counter()
+    code = main(["synthesize", "--config", str(config), "--out", str(out), "--quiet"])
+    seconds = time.perf_counter() - start
+    captured = capsys.readouterr()
+    assert code == 2 and seconds < 5.0 and captured.out == ""
+    [line] = captured.err.strip().splitlines()
+    size = synthesis.plan_size(load_config(config), out)
+    assert line.startswith("vacgrasp: error: ") and "Traceback" not in line
+    assert synthesis.format_bytes(size.total_bytes) in line and "711 TB" in line
+    assert f"{synthesis.format_bytes(size.free_bytes)[:-3]}" in line and " free" in line
+    assert not (tmp_path / "new").exists()
+
+
+def test_big_run_on_a_big_disk_is_announced_at_once(tmp_path, monkeypatch):
+    """Were the disk big enough, 10¹¹ grasps would be announced in well under a second."""
+    from vacgrasp_jax import synthesis
+
+    class Stop(Exception):
+        pass
+
+    def stop(config):
+        raise Stop
+
+    monkeypatch.setattr(synthesis.shutil, "disk_usage", lambda path: shutil_usage(10**16))
+    monkeypatch.setattr(synthesis, "load_objects", stop)
+    said = []
+    cfg = config_from_dict({**TINY, "grasps": {"count": 10**11, "unit_size": 256}})
+    start = time.perf_counter()
+    with pytest.raises(Stop):
+        synthesize(cfg, tmp_path / "ds", quiet=True, progress=said.append)
+    assert time.perf_counter() - start < 1.0
+    assert said == [
+        f"synthesising 100,000,000,000 grasps of 3 objects in 390,625,002 units into "
+        f"{tmp_path / 'ds'}: 711 TB on disk (10 PB free on {tmp_path})"
+    ]
+
+
+def shutil_usage(free: int):
+    import shutil
+
+    return shutil._ntuple_diskusage(free, 0, free)
+
+
+def test_cli_announces_size_and_time(reference, tmp_path, capsys):
+    """The tiny run through the CLI (in-process: the reference's programs are compiled): the size
+    line first, the projected time after the first units, and the reference's bytes."""
+    from vacgrasp_jax.cli import main
+
+    out = tmp_path / "ds"
+    code = main(["synthesize", "--config", str(_toml(tmp_path / "tiny.toml", TINY)), "--out", str(out), "--quiet"])  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 0, err
+    assert err[0] == (
+        f"synthesising 48 grasps of 3 objects in 6 units into {out}: 358 kB on disk "
+        f"({err[0].split('(')[1]}"
+    )
+    assert " free on " in err[0]
+    # Measured on box's second unit; can's mesh size bucket (4,096 faces) is still to compile.
+    assert err[1].startswith("projected time: ") and ": 32 grasps left at " in err[1]
+    assert (
+        "(measured on unit 2 of this run)" in err[1]
+        and "for each of 1 more mesh size bucket" in err[1]
+    )
+    assert len(err) == 2
+    assert _files(out) == _files(reference)
 
 
 def test_records_are_consistent(reference):

@@ -7,6 +7,7 @@ mesh files, object names, output folders), 1 for failures while computing, 130 o
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -311,8 +312,11 @@ def _cmd_show_grasp(args: argparse.Namespace) -> int:
 class _CompileClock:
     """Seconds JAX spent tracing, lowering and compiling, from `jax.monitoring` duration events.
 
-    The listener is registered once per process (jax.monitoring has no public unregister), and only
-    sums events while a clock is running.
+    `seconds` sums the `/jax/core/compile/` events: tracing, lowering, and XLA compiling or, for a
+    program found in the persistent compile cache, loading it (JAX times both as
+    `backend_compile_duration`). Cache hits are counted apart (`cache_hits`, `cache_seconds`), so
+    a warm cache does not pass for a fast compiler. The listeners are registered once per process
+    (jax.monitoring has no public unregister), and only sum events while a clock is running.
     """
 
     _registered = False
@@ -320,18 +324,29 @@ class _CompileClock:
 
     def __init__(self):
         self.seconds = 0.0
+        self.cache_hits = 0
+        self.cache_seconds = 0.0
 
     @classmethod
-    def _listener(cls, event: str, duration: float, **_: Any) -> None:
-        if event.startswith("/jax/core/compile/"):
-            for clock in cls._active:
+    def _duration(cls, event: str, duration: float, **_: Any) -> None:
+        for clock in cls._active:
+            if event.startswith("/jax/core/compile/"):
                 clock.seconds += duration
+            elif event == "/jax/compilation_cache/cache_retrieval_time_sec":
+                clock.cache_seconds += duration
+
+    @classmethod
+    def _event(cls, event: str, **_: Any) -> None:
+        if event == "/jax/compilation_cache/cache_hits":
+            for clock in cls._active:
+                clock.cache_hits += 1
 
     def __enter__(self) -> _CompileClock:
         if not _CompileClock._registered:
             import jax.monitoring
 
-            jax.monitoring.register_event_duration_secs_listener(_CompileClock._listener)
+            jax.monitoring.register_event_duration_secs_listener(_CompileClock._duration)
+            jax.monitoring.register_event_listener(_CompileClock._event)
             _CompileClock._registered = True
         _CompileClock._active.append(self)
         return self
@@ -409,6 +424,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             "compile_s": clock.seconds,
             "plot_s": plot_s,
             "plot_compile_s": plot_clock.seconds,
+            "cache_hits": clock.cache_hits + plot_clock.cache_hits,
+            "cache_load_s": clock.cache_seconds + plot_clock.cache_seconds,
             "best_grasp": {
                 "center": centers[best].tolist(),
                 "approach": approaches[best].tolist(),
@@ -460,8 +477,15 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     ]
     print(_table(["object", "NSVR", "class", "best q", "mean q", "feasible %", "grasps/s"], body))
     compile_total = sum(r["compile_s"] + r["plot_compile_s"] for r in records)
+    hits = sum(r["cache_hits"] for r in records)
+    cached = (
+        f", including {sum(r['cache_load_s'] for r in records):.1f} s loading {hits} programs "
+        "from the compile cache"
+        if hits
+        else ""
+    )
     print(
-        f"total {total:.1f} s (of which JIT compile {compile_total:.1f} s); "
+        f"total {total:.1f} s (of which JIT compile {compile_total:.1f} s{cached}); "
         f"results in {out / 'results.json'}"
     )
     return 0
@@ -491,10 +515,11 @@ def _cmd_synthesize(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CliError(f"{out}: output is not a folder")
     try:
-        _progress(f"synthesising {config.grasps.count} grasps ({args.backend}) into {out}")
+        # Announces the size on disk, then the projected time; refuses a run its disk cannot hold.
         totals = synthesize(
-            config, out, backend=args.backend, workers=args.workers, quiet=args.quiet
-        )
+            config, out, backend=args.backend, workers=args.workers, quiet=args.quiet,
+            progress=_progress,
+        )  # fmt: skip
     except (DatasetError, MeshError, ValueError) as error:
         raise CliError(str(error)) from None
     except PermissionError as error:
@@ -628,9 +653,15 @@ def _add_pose(parser: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     """The `vacgrasp` argument parser (usage errors raise `CliError`)."""
     parser = _Parser(prog=PROG, description="Grasp quality of a soft vacuum gripper (JAX).")
+    no_cache = "do not use JAX's persistent compile cache (also: VACGRASP_CACHE=off)"
+    parser.add_argument("--no-cache", action="store_true", help=no_cache)
+    # Also accepted after the command; SUPPRESS keeps the command's parser from resetting it.
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--no-cache", action="store_true", default=argparse.SUPPRESS, help=no_cache)
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    add_command = functools.partial(commands.add_parser, parents=[common])
 
-    quality = commands.add_parser("quality", help="grasp quality of one grasp on a mesh")
+    quality = add_command("quality", help="grasp quality of one grasp on a mesh")
     _add_pose(quality)
     quality.add_argument(
         "--solver",
@@ -641,16 +672,16 @@ def build_parser() -> argparse.ArgumentParser:
     quality.add_argument("--json", action="store_true", help="print one JSON object (SI units)")
     quality.set_defaults(run=_cmd_quality)
 
-    objects = commands.add_parser("objects", help="list the embedded objects")
+    objects = add_command("objects", help="list the embedded objects")
     objects.add_argument("--json", action="store_true", help="print a JSON list")
     objects.set_defaults(run=_cmd_objects)
 
-    show = commands.add_parser("show-grasp", help="save a picture of one grasp (GCS, like Fig. 5)")
+    show = add_command("show-grasp", help="save a picture of one grasp (GCS, like Fig. 5)")
     _add_pose(show)
     show.add_argument("--out", default="grasp.png", help="PNG file to write (default grasp.png)")
     show.set_defaults(run=_cmd_show_grasp)
 
-    demo = commands.add_parser("demo", help="score random grasps on every embedded object")
+    demo = add_command("demo", help="score random grasps on every embedded object")
     demo.add_argument("--grasps", type=_positive_int, default=300, help="grasps per object (300)")
     demo.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     demo.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
@@ -661,7 +692,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.set_defaults(run=_cmd_demo)
 
-    synth = commands.add_parser(
+    synth = add_command(
         "synthesize", help="synthesise a labelled dataset of depth patches from a config"
     )
     synth.add_argument("--config", required=True, help="experiment TOML (see experiments/)")
@@ -684,7 +715,7 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--json", action="store_true", help="print the totals as JSON")
     synth.set_defaults(run=_cmd_synthesize)
 
-    train = commands.add_parser(
+    train = add_command(
         "train", help="train the GA-CNN and the CNN (from a dataset, or synthesising as it goes)"
     )
     train.add_argument(
@@ -700,13 +731,11 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--json", action="store_true", help="print the results as JSON")
     train.set_defaults(run=_cmd_train)
 
-    models = commands.add_parser(
-        "models", help="parameter and layer counts of the GA-CNN and CNN presets"
-    )
+    models = add_command("models", help="parameter and layer counts of the GA-CNN and CNN presets")
     models.add_argument("presets", nargs="*", help="presets to describe (default: all)")
     models.set_defaults(run=_cmd_models)
 
-    ev = commands.add_parser(
+    ev = add_command(
         "evaluate", help="evaluate trained networks on a dataset's held-out objects (report folder)"
     )
     ev.add_argument(
@@ -731,11 +760,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run `vacgrasp` with `argv` (default sys.argv[1:]); returns the exit status."""
+    """Run `vacgrasp` with `argv` (default sys.argv[1:]); returns the exit status.
+
+    JAX's persistent compile cache is on (`vacgrasp_jax.cache`) unless `--no-cache` or
+    `VACGRASP_CACHE=off`.
+    """
     try:
         with warnings.catch_warnings():
             warnings.showwarning = _show_warning
             args = build_parser().parse_args(argv)
+            if not args.no_cache:
+                from vacgrasp_jax.cache import enable_compilation_cache
+
+                enable_compilation_cache()
             return args.run(args)
     except CliError as error:
         _error(error)

@@ -71,6 +71,7 @@ import dataclasses
 import difflib
 import hashlib
 import io
+import itertools
 import json
 import math
 import os
@@ -80,6 +81,7 @@ import time
 import warnings
 import zipfile
 from collections.abc import Collection, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Set as AbstractSet
 from pathlib import Path
 from typing import Any
 
@@ -812,7 +814,9 @@ class DatasetWriter:
 
         Args:
           expected_units: the unit ids the run planned; when given, every one must be finished and
-            no other may be present.
+            no other may be present. A set or range is only asked for its length and membership
+            (plus, when units are missing, iterated up to the first few missing), so a lazy set
+            such as `synthesis.UnitPlan.ids` is never listed; other collections are copied.
         Returns:
           the manifest totals.
         Raises:
@@ -820,14 +824,22 @@ class DatasetWriter:
         """
         self._check_open()
         if expected_units is not None:
-            expected = {int(u) for u in expected_units}
-            missing = sorted(expected - set(self._units))
-            extra = sorted(set(self._units) - expected)
-            for what, ids in (("missing", missing), ("unplanned", extra)):
-                if ids:
-                    shown = ", ".join(map(str, ids[:8])) + (", ..." if len(ids) > 8 else "")
+            lazy = isinstance(expected_units, (AbstractSet, range))
+            expected = expected_units if lazy else {int(u) for u in expected_units}
+            extra = sorted(u for u in self._units if u not in expected)
+            n_missing = len(expected) - (len(self._units) - len(extra))
+            missing: list[int] = []
+            if n_missing:
+                unfinished = (int(u) for u in expected if int(u) not in self._units)
+                missing = list(itertools.islice(unfinished, 8)) if lazy else sorted(unfinished)
+            for what, count, ids in (
+                ("missing", n_missing, missing),
+                ("unplanned", len(extra), extra),
+            ):
+                if count:
+                    shown = ", ".join(map(str, ids[:8])) + (", ..." if count > 8 else "")
                     raise DatasetError(
-                        f"{self.path}: cannot finish, {len(ids)} {what} unit(s): {shown}"
+                        f"{self.path}: cannot finish, {count} {what} unit(s): {shown}"
                     )
         orphans = self._orphans()
         if orphans:

@@ -68,7 +68,14 @@ from vacgrasp_jax.geometry import vertical_ray_heights
 from vacgrasp_jax.meshes import pose_mesh
 from vacgrasp_jax.models import class_activation_map, count_params
 from vacgrasp_jax.patches import PATCH_SIZE, cell_centers
-from vacgrasp_jax.synthesis import _OVERSAMPLE, Synthesizer, Unit, load_objects, plan_units
+from vacgrasp_jax.synthesis import (
+    _OVERSAMPLE,
+    Synthesizer,
+    Unit,
+    UnitPlan,
+    load_objects,
+    plan_units,
+)
 from vacgrasp_jax.types import Gripper, Mesh
 
 __all__ = [
@@ -217,9 +224,9 @@ def load_test_grasps(
     return {name: value[order] for name, value in grasps.items()}
 
 
-def _plan(dataset: Dataset) -> tuple[SynthesisConfig, dict[str, Mesh], dict[int, Unit]]:
-    """The dataset's resolved config, meshes and planned units by id (checked against the
-    manifest's object list); cached per dataset folder and config."""
+def _plan(dataset: Dataset) -> tuple[SynthesisConfig, dict[str, Mesh], UnitPlan]:
+    """The dataset's resolved config, meshes and planned units (`plan.get(unit_id)`; checked
+    against the manifest's object list); cached per dataset folder and config."""
     names = tuple(dataset.metadata.get("objects", ()))
     return _cached_plan(str(dataset.path), json.dumps(dataset.config, sort_keys=True), names)
 
@@ -234,7 +241,7 @@ def _cached_plan(path: str, config_json: str, stored: tuple[str, ...]):
             f"{path}: the config's objects {names} are not the dataset's {list(stored)} "
             "(a mesh folder read from another working directory?)"
         )
-    return config, meshes, {u.unit_id: u for u in plan_units(names, config)}
+    return config, meshes, plan_units(names, config)
 
 
 def _no_labels(mesh, pose, centers, approaches, rolls):

@@ -4,7 +4,9 @@ A run is planned as *work units*: chunks of `grasps.unit_size` grasps of one obj
 own seed, derived from the experiment seed, the object's index and the chunk's index alone. Every
 random draw of a unit comes from its seed, so a unit's records do not depend on which device or
 worker computed it, nor on what ran before: the dataset is the same whatever the number of devices
-or Ray workers, and a killed run resumes by computing the units the manifest does not list.
+or Ray workers, and a killed run resumes by computing the units the manifest does not list. The
+plan (`UnitPlan`) makes each unit when asked for, so its size costs nothing; before a run, its
+size on disk is checked against the free space (`plan_size`) and announced.
 
 One unit (S-1.01 … S-1.06 and the simulation, per grasp):
 
@@ -32,13 +34,21 @@ workers (`backend="ray"`, `pip install vacgrasp_jax[ray]`); the host writes fini
 
 from __future__ import annotations
 
+import bisect
+import collections
+import contextlib
 import dataclasses
 import functools
+import itertools
+import json
 import math
+import operator
+import shutil
 import sys
 import time
 import warnings
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Set as AbstractSet
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import SingleDeviceSharding
 
+from vacgrasp_jax.budget import with_budget
 from vacgrasp_jax.camera import (
     Camera,
     RenderSettings,
@@ -56,19 +67,37 @@ from vacgrasp_jax.camera import (
     render_depth,
 )
 from vacgrasp_jax.config import SynthesisConfig, config_to_dict
-from vacgrasp_jax.dataset import DatasetWriter
+from vacgrasp_jax.dataset import (
+    MANIFEST_NAME,
+    RECORD_BYTES,
+    DatasetError,
+    DatasetWriter,
+    estimate_dataset_bytes,
+)
 from vacgrasp_jax.geometry import frame_from_approach
-from vacgrasp_jax.meshes import MeshError, MeshWarning, load_folder, pose_mesh, to_trimesh
-from vacgrasp_jax.objects import default_objects
+from vacgrasp_jax.meshes import (
+    MeshError,
+    MeshWarning,
+    _find_mesh_files,
+    load_folder,
+    pose_mesh,
+    to_trimesh,
+)
+from vacgrasp_jax.objects import OBJECT_NAMES, default_objects
 from vacgrasp_jax.patches import patches_from_points
 from vacgrasp_jax.quality import batch_quality, map_chunks
 from vacgrasp_jax.sampling import cone_directions
 from vacgrasp_jax.types import Mesh
 
 __all__ = [
-    "Unit",
+    "DiskSpaceError",
+    "RunSize",
     "Synthesizer",
+    "Unit",
+    "UnitPlan",
+    "check_disk_space",
     "load_objects",
+    "plan_size",
     "plan_units",
     "split_objects",
     "synthesize",
@@ -125,37 +154,208 @@ def split_objects(names: Sequence[str], config: SynthesisConfig) -> dict[str, st
     return {name: "test" if name in test else "train" for name in names}
 
 
-def plan_units(names: Sequence[str], config: SynthesisConfig) -> list[Unit]:
-    """All work units of the experiment, in order (unit ids are stable for a config)."""
+def _object_counts(n_objects: int, config: SynthesisConfig) -> list[int]:
+    """Grasps of each object: `grasps.count` each (`per_object`), else shared out evenly."""
     grasps = config.grasps
-    n_objects = len(names)
     if grasps.per_object:
-        counts = [grasps.count] * n_objects
-    else:
-        base, extra = divmod(grasps.count, n_objects)
-        counts = [base + (i < extra) for i in range(n_objects)]
-    # Unit ids leave room for every object's chunks, so adding grasps keeps existing ids.
-    stride = max(1, math.ceil(max(counts) / grasps.unit_size))
-    splits = split_objects(names, config)
-    units = []
-    for object_id, (name, count) in enumerate(zip(names, counts)):
-        for chunk in range(math.ceil(count / grasps.unit_size)):
-            size = min(grasps.unit_size, count - chunk * grasps.unit_size)
-            units.append(
-                Unit(
-                    unit_id=object_id * stride + chunk,
-                    object_id=object_id,
-                    chunk=chunk,
-                    split=splits[name],
-                    size=size,
-                    seed=unit_seed(config.seed, object_id, chunk),
-                )
-            )
-    return units
+        return [grasps.count] * n_objects
+    base, extra = divmod(grasps.count, n_objects)
+    return [base + (i < extra) for i in range(n_objects)]
+
+
+class UnitPlan(Sequence[Unit]):
+    """The work units of an experiment, in order, each made when it is asked for.
+
+    A unit is a function of its object and chunk alone, so the plan keeps per-object counts, not
+    units: 10¹¹ grasps in units of 256 are 3.9·10⁸ units, which as a list would fill the memory
+    before the run could start. Indexing, iteration and `get(unit_id)` make `Unit`s on demand
+    (the last few thousand are kept, so asking twice gives the same object).
+
+    Attributes:
+      names: the object names, by object id.
+      counts: grasps of each object.
+      chunks: units of each object.
+      n_grasps: grasps of the whole plan.
+      stride: unit ids are `object_id * stride + chunk`; it leaves room for every object's chunks,
+        so adding grasps keeps existing ids.
+      ids: the planned unit ids, a set whose membership test is arithmetic.
+    """
+
+    def __init__(self, names: Sequence[str], config: SynthesisConfig):
+        self.names = list(names)
+        self.config = config
+        self.unit_size = config.grasps.unit_size
+        self.counts = _object_counts(len(self.names), config)
+        self.n_grasps = sum(self.counts)
+        self.splits = split_objects(self.names, config)
+        self.chunks = [math.ceil(count / self.unit_size) for count in self.counts]
+        self._starts = list(itertools.accumulate(self.chunks, initial=0))
+        self.stride = max(1, max(self.chunks))
+        self.ids = _UnitIds(self)
+        self._make = functools.lru_cache(maxsize=4096)(self._make_unit)
+
+    def __len__(self) -> int:
+        return self._starts[-1]
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return [self[i] for i in range(*index.indices(len(self)))]
+        index = operator.index(index)
+        if index < 0:
+            index += len(self)
+        if not 0 <= index < len(self):
+            raise IndexError(f"unit index {index} out of range (the plan has {len(self)} units)")
+        object_id = bisect.bisect_right(self._starts, index) - 1
+        return self._make(object_id, index - self._starts[object_id])
+
+    def __iter__(self) -> Iterator[Unit]:
+        for object_id, n_chunks in enumerate(self.chunks):
+            for chunk in range(n_chunks):
+                yield self._make(object_id, chunk)
+
+    def __contains__(self, unit: object) -> bool:
+        return isinstance(unit, Unit) and self.get(unit.unit_id) == unit
+
+    def __repr__(self) -> str:
+        return (
+            f"UnitPlan({len(self.names)} objects, {self.n_grasps} grasps, {len(self)} units "
+            f"of {self.unit_size})"
+        )
+
+    def get(self, unit_id: int, default: Unit | None = None) -> Unit | None:
+        """The unit with id `unit_id`, or `default` when the plan has none."""
+        object_id, chunk = divmod(int(unit_id), self.stride)
+        if unit_id < 0 or object_id >= len(self.chunks) or chunk >= self.chunks[object_id]:
+            return default
+        return self._make(object_id, chunk)
+
+    def grasps_of(self, unit_ids: Iterable[int]) -> int:
+        """Grasps of the planned units among `unit_ids` (others are not counted)."""
+        return sum(unit.size for unit in map(self.get, unit_ids) if unit is not None)
+
+    def _make_unit(self, object_id: int, chunk: int) -> Unit:
+        count = self.counts[object_id]
+        return Unit(
+            unit_id=object_id * self.stride + chunk,
+            object_id=object_id,
+            chunk=chunk,
+            split=self.splits[self.names[object_id]],
+            size=min(self.unit_size, count - chunk * self.unit_size),
+            seed=unit_seed(self.config.seed, object_id, chunk),
+        )
+
+
+class _UnitIds(AbstractSet[int]):
+    """The unit ids of a `UnitPlan`, without listing them."""
+
+    def __init__(self, plan: UnitPlan):
+        self._plan = plan
+
+    def __contains__(self, unit_id: object) -> bool:
+        if isinstance(unit_id, bool):
+            return False
+        try:
+            index = operator.index(unit_id)
+        except TypeError:
+            return False
+        return self._plan.get(index) is not None
+
+    def __iter__(self) -> Iterator[int]:
+        plan = self._plan
+        for object_id, n_chunks in enumerate(plan.chunks):
+            yield from range(object_id * plan.stride, object_id * plan.stride + n_chunks)
+
+    def __len__(self) -> int:
+        return len(self._plan)
+
+    @classmethod
+    def _from_iterable(cls, ids: Iterable[int]) -> frozenset[int]:
+        # Set operations (`plan.ids & done`) give plain sets of what they hold.
+        return frozenset(ids)
+
+
+def plan_units(names: Sequence[str], config: SynthesisConfig) -> UnitPlan:
+    """All work units of the experiment, in order (unit ids are stable for a config); lazy."""
+    return UnitPlan(names, config)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSize:
+    """What a synthesis run will write, known before any mesh is loaded (`plan_size`).
+
+    Attributes:
+      n_objects: objects of the run (mesh files in the folder: one that fails to load lowers it).
+      n_grasps: grasps of the whole dataset.
+      n_units: work units (shards) of the whole dataset.
+      total_bytes: the whole dataset's shards on disk [bytes] (`dataset.estimate_dataset_bytes`);
+        an upper bound when `upper_bound` (grasps with q <= q_min are not stored).
+      done_bytes: what an unfinished dataset in the output folder already holds [bytes].
+      free_bytes: free space of the output folder's disk [bytes].
+      disk: the output folder, or its nearest existing parent (whose disk is measured).
+      upper_bound: `grasps.store_discarded` is off, so fewer bytes will be written.
+    """
+
+    n_objects: int
+    n_grasps: int
+    n_units: int
+    total_bytes: int
+    done_bytes: int
+    free_bytes: int
+    disk: Path
+    upper_bound: bool
+
+    @property
+    def needed_bytes(self) -> int:
+        """Bytes still to be written [bytes]."""
+        return max(0, self.total_bytes - self.done_bytes)
+
+    @property
+    def fits(self) -> bool:
+        return self.needed_bytes <= self.free_bytes
+
+
+def _n_objects(config: SynthesisConfig) -> int:
+    """Objects of the run, counted without loading a mesh."""
+    objects = config.objects
+    if objects.names:
+        return len(objects.names)
+    if objects.embedded:
+        return len(OBJECT_NAMES)
+    folder = Path(objects.source)
+    if not folder.is_dir():
+        raise MeshError(f"{folder}: folder not found")
+    return max(1, len(_find_mesh_files(folder)))
+
+
+def plan_size(config: SynthesisConfig, out_dir: str | Path) -> RunSize:
+    """Size on disk of the dataset of `config`, what `out_dir` already holds of it, and the free
+    space there; quick at any grasp count (no mesh is loaded, no unit is listed)."""
+    counts = _object_counts(_n_objects(config), config)
+    unit_size = config.grasps.unit_size
+    out_dir = Path(out_dir)
+    disk = next(p for p in (out_dir, *out_dir.absolute().parents) if p.exists())
+    done = 0
+    with contextlib.suppress(OSError, ValueError, TypeError, KeyError):
+        # An unfinished dataset's shards are already there; the writer checks the rest later.
+        done = int(json.loads((out_dir / MANIFEST_NAME).read_text())["totals"]["bytes"])
+    return RunSize(
+        n_objects=len(counts),
+        n_grasps=sum(counts),
+        n_units=sum(math.ceil(count / unit_size) for count in counts),
+        # Per object: an object's last unit may be short.
+        total_bytes=sum(estimate_dataset_bytes(count, unit_size) for count in counts),
+        done_bytes=done,
+        free_bytes=shutil.disk_usage(disk).free,
+        disk=disk,
+        upper_bound=not config.grasps.store_discarded,
+    )
 
 
 def load_objects(config: SynthesisConfig) -> tuple[dict[str, Mesh], list[tuple[str, str]]]:
     """The experiment's meshes by name, and the (file, error) of each mesh file that was skipped.
+
+    Loaded meshes get list sizes (`budget.with_budget`) measured at the smallest rescaling of
+    `scene.scale`; the embedded objects, coarse and small, keep the default sizes.
 
     Broken files in a folder are skipped (`objects.on_error = "skip"`, the default: one bad scan
     should not stop a million-grasp run, and the manifest records it) or stop the run ("raise").
@@ -167,7 +367,11 @@ def load_objects(config: SynthesisConfig) -> tuple[dict[str, Mesh], list[tuple[s
     else:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", MeshWarning)
-            meshes = load_folder(objects.source, units=objects.units, on_error=objects.on_error)
+            meshes = load_folder(
+                objects.source, units=objects.units, on_error=objects.on_error, budget=False
+            )
+        # List sizes for the densest the objects get: at the smallest rescaling.
+        meshes = {n: with_budget(m, scale=config.scene.scale[0]) for n, m in meshes.items()}
         skipped = []
         for warning in caught:
             if issubclass(warning.category, MeshWarning):
@@ -511,6 +715,132 @@ def _progress(total: int, done: int, quiet: bool):
     )
 
 
+def format_bytes(n: float) -> str:
+    """`n` bytes in decimal units: '7.11 GB', '710 TB'."""
+    if n < 1000:
+        return f"{n:.0f} B"
+    for unit in ("kB", "MB", "GB", "TB"):
+        n /= 1000
+        if n < 1000:
+            return f"{n:.3g} {unit}"
+    return f"{n / 1000:,.3g} PB" if n < 1e6 else f"{n / 1000:,.0f} PB"
+
+
+def format_duration(seconds: float) -> str:
+    """A duration for people: '42 s', '25 min', '3.2 h', '4.1 days', '3.2 years'."""
+    day, year = 86400.0, 365.25 * 86400.0
+    if seconds < 60:
+        return f"{seconds:.0f} s"
+    if seconds < 2 * 3600:
+        return f"{seconds / 60:.0f} min"
+    if seconds < 2 * day:
+        return f"{seconds / 3600:.1f} h"
+    if seconds < 2 * year:
+        return f"{seconds / day:.1f} days"
+    return (
+        f"{seconds / year:,.3g} years" if seconds < 1000 * year else f"{seconds / year:,.0f} years"
+    )
+
+
+def describe_size(size: RunSize, out_dir: str | Path) -> str:
+    """The announcement of a run's size: grasps, units, bytes on disk and the free space."""
+    bound = "at most " if size.upper_bound else ""
+    done = f", {format_bytes(size.done_bytes)} of it already there" if size.done_bytes else ""
+    return (
+        f"synthesising {size.n_grasps:,} grasps of {size.n_objects} objects in {size.n_units:,} "
+        f"units into {out_dir}: {bound}{format_bytes(size.total_bytes)} on disk{done} "
+        f"({format_bytes(size.free_bytes)} free on {size.disk})"
+    )
+
+
+class DiskSpaceError(DatasetError):
+    """The dataset of a run cannot fit the free space of its output disk."""
+
+
+def check_disk_space(size: RunSize, out_dir: str | Path) -> None:
+    """Raises `DiskSpaceError` (naming the projected size and the free space) when the rest of
+    the dataset cannot fit its disk."""
+    if size.fits:
+        return
+    bound = " at most" if size.upper_bound else ""
+    left = f" more ({format_bytes(size.done_bytes)} are written)" if size.done_bytes else ""
+    raise DiskSpaceError(
+        f"{out_dir}: the dataset would take{bound} {format_bytes(size.needed_bytes)}{left} "
+        f"({size.n_grasps:,} grasps of {RECORD_BYTES:,} bytes in {size.n_units:,} shards), but "
+        f"{size.disk} has {format_bytes(size.free_bytes)} free; lower grasps.count or write "
+        "the dataset elsewhere"
+    )
+
+
+class _Forecast:
+    """The projected time of a run, announced once, from work the run does anyway.
+
+    Work is observed in steps: a group of units (one per local device) or one Ray result, with
+    its wall time. A step that compiles (the first of a mesh size bucket; for Ray the first
+    result of each worker) is set apart. The rate of the next `steady` steps, whose programs
+    were compiled, times the grasps left; and, locally, the first compiling step's time beyond
+    that rate is charged once for each mesh size bucket still to come (`pending`; None: unknown).
+    """
+
+    def __init__(self, remaining: int, steady: int, pending: set[int] | None):
+        self.left = remaining
+        self.steady = steady
+        self.pending = pending
+        self.compiling: tuple[int, float] | None = None
+        self.grasps, self.seconds, self.steps = 0, 0.0, 0
+        self.units, self.first_steady = 0, 0
+        self.announced = False
+
+    def observe(
+        self,
+        n_grasps: int,
+        n_units: int,
+        seconds: float,
+        compiling: bool,
+        bucket: int | None = None,
+    ) -> str | None:
+        """Record a step; the announcement the first time enough steady steps are in, else None."""
+        if self.announced:
+            return None
+        first_unit, self.units = self.units + 1, self.units + n_units
+        self.left -= n_grasps
+        if self.pending is not None and bucket is not None:
+            self.pending.discard(bucket)
+        if compiling:
+            self.compiling = self.compiling or (n_grasps, seconds)
+            return None
+        self.first_steady = self.first_steady or first_unit
+        self.grasps, self.seconds, self.steps = (
+            self.grasps + n_grasps, self.seconds + seconds, self.steps + 1
+        )  # fmt: skip
+        if self.steps < self.steady:
+            return None
+        self.announced = True
+        if self.left <= 0:
+            return None
+        rate = self.grasps / max(self.seconds, 1e-9)
+        total = self.left / rate
+        units = (
+            f"unit {self.units}"
+            if self.first_steady == self.units
+            else f"units {self.first_steady}–{self.units}"
+        )
+        text = (
+            f"{self.left:,} grasps left at {rate:,.0f} grasps/s (measured on {units} of this run)"
+        )
+        if self.pending is None:
+            text += ", not counting the workers' compiles of new mesh size buckets"
+        elif self.pending:
+            n_more = len(self.pending)
+            each = max(0.0, self.compiling[1] - self.compiling[0] / rate) if self.compiling else 0.0
+            total += n_more * each
+            text += (
+                f", plus ~{format_duration(each)} of compiling for each of {n_more} more mesh "
+                f"size bucket{'s' if n_more > 1 else ''}"
+            )
+        return f"projected time: {format_duration(total)}: {text}"
+
+
 def synthesize(
     config: SynthesisConfig,
     out_dir: str | Path,
@@ -518,8 +848,14 @@ def synthesize(
     backend: str = "local",
     workers: int = 2,
     quiet: bool = False,
+    progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Synthesise (or resume) the dataset of `config` into `out_dir`.
+
+    Before anything is loaded or compiled, the dataset's size on disk is projected (`plan_size`)
+    and a run that cannot fit the free space there is refused (`DiskSpaceError`); `progress` is
+    told the size, then, once the first units after the compiling ones are done, the projected
+    time. Units are planned lazily (`UnitPlan`): memory grows with the units done, not planned.
 
     Args:
       config: the experiment (see `config.SynthesisConfig`).
@@ -528,15 +864,22 @@ def synthesize(
         else a local one with `workers` CPUs).
       workers: Ray worker processes (backend "ray").
       quiet: no progress bar.
+      progress: called with each announcement (one line); None: silent.
     Returns:
       the manifest totals plus "stats" (occluded contact points, render and culling overflows),
       "seconds" and "computed_grasps" of this run (a resumed run computes only what is missing).
+    Raises:
+      DiskSpaceError: the rest of the dataset cannot fit the free space of `out_dir`'s disk.
     """
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+    size = plan_size(config, out_dir)
+    check_disk_space(size, out_dir)
+    announce = progress or (lambda message: None)
+    announce(describe_size(size, out_dir))
     meshes, skipped = load_objects(config)
     names = list(meshes)
-    units = plan_units(names, config)
+    plan = plan_units(names, config)
     writer = DatasetWriter(
         out_dir, config_to_dict(config), metadata={"objects": names}, q_min=config.grasps.q_min
     )
@@ -544,12 +887,16 @@ def synthesize(
         for file, error in skipped:
             writer.skip(file, error)
         done = writer.done_units()
-        todo = [u for u in units if u.unit_id not in done]
+        todo = (u for u in plan if u.unit_id not in done)
         stats = {"occluded": 0, "render_overflow": 0, "quality_overflow": 0}
-        computed = sum(u.size for u in todo)
-        total = sum(u.size for u in units)
-        bar = _progress(total, total - computed, quiet)
+        computed = plan.n_grasps - plan.grasps_of(done)
+        bar = _progress(plan.n_grasps, plan.n_grasps - computed, quiet)
         start = time.perf_counter()
+
+        def say(message: str | None) -> None:
+            if message is not None:
+                with bar.external_write_mode():
+                    announce(message)
 
         def store(unit: Unit, records: dict[str, np.ndarray], unit_stats: dict[str, int]) -> None:
             n_dropped = 0
@@ -563,31 +910,77 @@ def synthesize(
             bar.update(unit.size)
 
         if backend == "local":
-            synth = Synthesizer(config, meshes)
-            n_dev = len(synth.devices)
-            for object_units in _by_object(todo):
-                for i in range(0, len(object_units), n_dev):
-                    group = object_units[i : i + n_dev]
-                    for unit, (records, unit_stats) in zip(group, synth.run(group)):
-                        store(unit, records, unit_stats)
+            results = _run_local(config, meshes, plan, done, todo, computed, say)
         else:
-            for unit, records, unit_stats in _run_ray(config, todo, workers):
-                store(unit, records, unit_stats)
+            results = _timed(_run_ray(config, todo, workers), computed, workers, say)
+        for unit, records, unit_stats in results:
+            store(unit, records, unit_stats)
         bar.close()
         seconds = time.perf_counter() - start
-        finished = writer.done_units()
-        if all(u.unit_id in finished for u in units):
-            totals = writer.finish(expected_units=[u.unit_id for u in units])
+        if len(plan.ids & writer.done_units()) == len(plan):  # O(done), the plan is not listed
+            totals = writer.finish(expected_units=plan.ids)
         else:
             totals = writer.manifest()["totals"]
     return {**totals, "stats": stats, "seconds": seconds, "computed_grasps": computed}
 
 
-def _by_object(units: Iterable[Unit]) -> list[list[Unit]]:
-    groups: dict[int, list[Unit]] = {}
-    for unit in units:
-        groups.setdefault(unit.object_id, []).append(unit)
-    return [groups[k] for k in sorted(groups)]
+def _run_local(
+    config: SynthesisConfig,
+    meshes: dict[str, Mesh],
+    plan: UnitPlan,
+    done: Iterable[int],
+    todo: Iterable[Unit],
+    remaining: int,
+    say: Callable[[str | None], None],
+) -> Iterator[tuple[Unit, dict[str, np.ndarray], dict[str, int]]]:
+    """(unit, records, stats) of `todo` on the local devices, one group of units (one per device)
+    at a time; `say` gets the projected time once (each group is timed up to the moment the
+    caller asks for the next, its writing included)."""
+    synth = Synthesizer(config, meshes)
+    # Programs are compiled per mesh size bucket (face count): once per bucket.
+    bucket = [mesh.n_faces for mesh in synth.meshes]
+    pending = {bucket[i] for i in _objects_left(plan, done)}
+    forecast = _Forecast(remaining, steady=1, pending=pending)
+    compiled: set[int] = set()
+    for group in _groups(todo, len(synth.devices)):
+        start = time.perf_counter()
+        for unit, (records, stats) in zip(group, synth.run(group)):
+            yield unit, records, stats
+        this = bucket[group[0].object_id]
+        seconds = time.perf_counter() - start
+        n_grasps = sum(u.size for u in group)
+        say(forecast.observe(n_grasps, len(group), seconds, this not in compiled, this))
+        compiled.add(this)
+
+
+def _timed(
+    results: Iterable[tuple[Unit, Any, Any]],
+    remaining: int,
+    workers: int,
+    say: Callable[[str | None], None],
+) -> Iterator[tuple[Unit, Any, Any]]:
+    """Ray results passed through, timed between arrivals; `say` gets the projected time once
+    (the first result of each worker compiles)."""
+    forecast = _Forecast(remaining, steady=workers, pending=None)
+    last = time.perf_counter()
+    for index, result in enumerate(results):
+        yield result
+        now = time.perf_counter()
+        say(forecast.observe(result[0].size, 1, now - last, compiling=index < workers))
+        last = now
+
+
+def _objects_left(plan: UnitPlan, done: Iterable[int]) -> list[int]:
+    """Object ids with units not in `done` (work in the units done, not the plan)."""
+    finished = collections.Counter(unit.object_id for unit in map(plan.get, done) if unit)
+    return [i for i, n in enumerate(plan.chunks) if n > finished[i]]
+
+
+def _groups(units: Iterable[Unit], size: int) -> Iterator[list[Unit]]:
+    """Consecutive units of one object, `size` at a time (a plan lists the objects in order)."""
+    for _, same_object in itertools.groupby(units, key=lambda unit: unit.object_id):
+        while group := list(itertools.islice(same_object, size)):
+            yield group
 
 
 # Ray: each worker process builds its own Synthesizer once (meshes, compiles) and computes units.
@@ -595,11 +988,16 @@ def _by_object(units: Iterable[Unit]) -> list[list[Unit]]:
 _WORKER: dict[str, Any] = {}
 
 
-def _ray_unit(config_data: dict[str, Any], unit: Unit):
+def _ray_unit(config_data: dict[str, Any], unit: Unit, cache_dir: str | None = None):
     from vacgrasp_jax.config import config_from_dict
 
     key = repr(sorted(config_data.items()))
     if _WORKER.get("key") != key:
+        if cache_dir and not _WORKER:
+            # The driver's compile cache, so that workers on its machine compile once too.
+            from vacgrasp_jax.cache import enable_compilation_cache
+
+            enable_compilation_cache(cache_dir)
         config = config_from_dict(config_data)
         meshes, _ = load_objects(config)
         _WORKER.update(key=key, synth=Synthesizer(config, meshes))
@@ -607,8 +1005,12 @@ def _ray_unit(config_data: dict[str, Any], unit: Unit):
     return unit, records, stats
 
 
-def _run_ray(config: SynthesisConfig, units: list[Unit], workers: int):
-    """Compute `units` as Ray tasks (one unit each, results streamed back as they finish)."""
+def _run_ray(config: SynthesisConfig, units: Iterable[Unit], workers: int):
+    """Compute `units` as Ray tasks (one unit each, results streamed back as they finish).
+
+    Tasks are submitted as results come back, two per cluster CPU at most, so the driver holds a
+    bounded number of them however many units are planned.
+    """
     try:
         import ray
     except ImportError as error:
@@ -618,10 +1020,14 @@ def _run_ray(config: SynthesisConfig, units: list[Unit], workers: int):
         ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
     try:
         task = ray.remote(num_cpus=1)(_ray_unit)
-        data = config_to_dict(config)
-        pending = [task.remote(data, unit) for unit in units]
+        data = ray.put(config_to_dict(config))
+        cache = jax.config.jax_compilation_cache_dir
+        in_flight = 2 * max(workers, int(ray.cluster_resources().get("CPU", workers)))
+        units = iter(units)
+        pending = [task.remote(data, u, cache) for u in itertools.islice(units, in_flight)]
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)
+            pending.extend(task.remote(data, u, cache) for u in itertools.islice(units, 1))
             yield ray.get(ready[0])
     finally:
         if started:
