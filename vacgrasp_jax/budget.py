@@ -50,8 +50,13 @@ def measure_demand(
     default limits (a count beyond those is a lower bound)."""
     probe = Settings(fallback_factor=16).fallback()
     return np.asarray(
-        _demand(mesh, jnp.asarray(centers, jnp.float32), jnp.asarray(approaches, jnp.float32),
-                gripper, probe)
+        _demand(
+            mesh,
+            jnp.asarray(centers, jnp.float32),
+            jnp.asarray(approaches, jnp.float32),
+            gripper,
+            probe,
+        )
     )
 
 

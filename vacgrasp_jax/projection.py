@@ -357,7 +357,9 @@ def surface_profiles(
     )
 
 
-def walk_spokes(profiles: SurfaceProfiles, gripper: Gripper) -> tuple[jax.Array, jax.Array, jax.Array]:
+def walk_spokes(
+    profiles: SurfaceProfiles, gripper: Gripper
+) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Place the rings on each spoke's profile by arc length (restrictions (2)–(7), see module doc),
     for one grasp (`profiles` without the batch axis).
 
@@ -410,7 +412,9 @@ def walk_spokes(profiles: SurfaceProfiles, gripper: Gripper) -> tuple[jax.Array,
     turns = jax.lax.stop_gradient(turns)
     at_turn = turns[:, None] & (jnp.arange(n_profile) == n_on[:, None])
     radii = jnp.asarray(layout.profile_radii, heights.dtype)
-    radii = jnp.where(at_turn, (take(radii[None].repeat(heights.shape[0], 0), last) + extent)[:, None], radii)
+    radii = jnp.where(
+        at_turn, (take(radii[None].repeat(heights.shape[0], 0), last) + extent)[:, None], radii
+    )
     heights = jnp.where(at_turn, (h_last + drop)[:, None], heights)
     on_surface = on_surface | at_turn
 

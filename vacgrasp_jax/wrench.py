@@ -68,8 +68,10 @@ def grasp_matrix(pad: PadContact, gripper: Gripper = Gripper()) -> GraspMatrix:
     # (17), with A^cov ≤ A^{Reg.V} (5) so that p ∈ [0, 1].
     pressure = jnp.minimum(vacuum_area / gripper.vacuum_area, 1.0) ** 2
     axis = wrench_axis(area_normal, areas, gripper)
-    # Pad-frame (x, y) components in the wrench frame: rotate by −(the axis' angle).
-    rotate = lambda v: (axis[0] * v[:, 0] + axis[1] * v[:, 1], axis[0] * v[:, 1] - axis[1] * v[:, 0])  # noqa: E731
+
+    def rotate(v):  # pad-frame (x, y) components in the wrench frame
+        return axis[0] * v[:, 0] + axis[1] * v[:, 1], axis[0] * v[:, 1] - axis[1] * v[:, 0]
+
     mu = gripper.friction
     ax, ay = rotate(area_normal)
     az = area_normal[:, 2]
