@@ -182,8 +182,8 @@ def grasp_quality(
       center: (3,) or (B, 3) contact point c in WCS [m].
       approach: (3,) or (B, 3) approach direction d in WCS, pointing into the object (any length > 0).
       gripper: pad geometry and physics.
-      roll: () or (B,) rotation of the pad frame about d [rad] (quality changes only through
-        discretisation).
+      roll: () or (B,) rotation of the pad frame about d [rad] (with the default
+        `Gripper.wrench_frame`, quality changes only through the pad's discretisation).
       settings: numerical settings.
     Returns:
       GraspResult, with a leading (B,) axis on every field for batched input. Differentiable with
