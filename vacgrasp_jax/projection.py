@@ -412,9 +412,7 @@ def walk_spokes(
     turns = jax.lax.stop_gradient(turns)
     at_turn = turns[:, None] & (jnp.arange(n_profile) == n_on[:, None])
     radii = jnp.asarray(layout.profile_radii, heights.dtype)
-    radii = jnp.where(
-        at_turn, (take(radii[None].repeat(heights.shape[0], 0), last) + extent)[:, None], radii
-    )
+    radii = jnp.where(at_turn, (radii[last[:, 0]] + extent)[:, None], radii)
     heights = jnp.where(at_turn, (h_last + drop)[:, None], heights)
     on_surface = on_surface | at_turn
 

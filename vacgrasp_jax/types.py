@@ -112,7 +112,10 @@ class Settings:
     def for_mesh(self, mesh: Mesh) -> Settings:
         """These settings with every list size given: from here, else `mesh.budget`, else the
         defaults."""
-        sizes = mesh.budget or DEFAULT_LIMITS
+        return self._sized(mesh.budget or DEFAULT_LIMITS)
+
+    def _sized(self, sizes: tuple[int, int, int]) -> Settings:
+        """These settings with the list sizes not given here taken from `sizes`."""
         names = ("max_clusters", "max_crossings", "max_samples")
         return dataclasses.replace(
             self, **{n: getattr(self, n) or size for n, size in zip(names, sizes)}
@@ -122,15 +125,12 @@ class Settings:
         """The settings a grasp that overflowed is recomputed with: limits × `fallback_factor`
         (list sizes not given are taken as `DEFAULT_LIMITS`; see `for_mesh`)."""
         k = self.fallback_factor
-        clusters, crossings, samples = (
-            getattr(self, n) or d
-            for n, d in zip(("max_clusters", "max_crossings", "max_samples"), DEFAULT_LIMITS)
-        )
+        sized = self._sized(DEFAULT_LIMITS)
         return dataclasses.replace(
-            self,
-            max_clusters=k * clusters,
-            max_crossings=k * crossings,
-            max_samples=k * samples,
+            sized,
+            max_clusters=k * sized.max_clusters,
+            max_crossings=k * sized.max_crossings,
+            max_samples=k * sized.max_samples,
             fallback_factor=1,
         )
 
