@@ -16,10 +16,13 @@ from vacgrasp_jax.models import (
     class_activation_map,
     cnn_config,
     count_layers,
+    count_macs,
     count_params,
     count_params_analytic,
     create_model,
+    default_preset,
     describe,
+    fold_batchnorm,
     model_config,
 )
 
@@ -71,6 +74,39 @@ def test_preset_param_counts_and_cnn_twin(preset, target, tolerance):
     assert not twin.cbam and twin.blocks == config.blocks
     assert abs(n_cnn / n_ga - 1) < 0.02
     assert model_config(preset, cnn=True) == twin == model_config(f"{preset}-cnn")
+
+
+def test_cpu_preset_keeps_the_design_at_a_fraction_of_the_compute():
+    cpu, compact = model_config("cpu"), model_config("compact")
+    assert cpu.cbam and cpu.channels == "z" and len(cpu.widths) == 4 and cpu.feature_size == 3
+    twin = cnn_config(cpu)
+    assert (
+        not twin.cbam and abs(count_params_analytic(twin) / count_params_analytic(cpu) - 1) < 0.02
+    )
+    assert count_macs(cpu) < count_macs(compact) / 20
+    # this suite runs on the CPU: "auto" is the cpu preset
+    assert default_preset() == "cpu" and model_config("auto") == cpu
+
+
+def test_folded_batchnorm_predicts_the_same(tiny):
+    """BN folded into the convolutions: the eval-mode output, with non-trivial running statistics."""
+    model = create_model(model_config("tiny"), seed=3)
+    rng = np.random.default_rng(0)
+    for _, module in nnx.iter_modules(model):
+        if isinstance(module, nnx.BatchNorm):
+            c = module.mean.shape
+            module.mean[...] = jnp.asarray(rng.normal(0, 0.3, c), jnp.float32)
+            module.var[...] = jnp.asarray(rng.uniform(0.3, 2.0, c), jnp.float32)
+            module.scale[...] = jnp.asarray(rng.uniform(0.5, 1.5, c), jnp.float32)
+            module.bias[...] = jnp.asarray(rng.normal(0, 0.3, c), jnp.float32)
+    folded = fold_batchnorm(model)
+    assert folded.config.fold_bn and not any(
+        isinstance(m, nnx.BatchNorm) for _, m in nnx.iter_modules(folded)
+    )
+    patches = jnp.asarray(_patches(16, seed=2))
+    q, q_folded = model(patches), folded(patches)
+    assert float(jnp.std(q)) > 0.01  # the check can see a difference
+    np.testing.assert_allclose(q_folded, q, atol=1e-5)
 
 
 def test_layer_counts():

@@ -74,6 +74,8 @@ class ModelConfig:
       bn_momentum: BatchNorm running-average momentum (Flax convention: 0.9 = PyTorch's 0.1).
       zero_init_residual: start each block's last BN scale at 0, so every block begins as the
         identity (Goyal et al. 2017); keeps a 24-block network stable at Adam 1e-3.
+      fold_bn: inference only: every BatchNorm folded into the convolution before it (a conv
+        bias instead), as `fold_batchnorm` makes from a trained model; not for training.
     """
 
     name: str = "custom"
@@ -90,6 +92,7 @@ class ModelConfig:
     negative_slope: float = 0.01
     bn_momentum: float = 0.9
     zero_init_residual: bool = True
+    fold_bn: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
@@ -145,24 +148,37 @@ class ModelConfig:
         return dataclasses.replace(self, **changes)
 
 
-# The stated 3.23 M budget at the paper's depth: the paper's widths × 0.3125 (20/40/80/160 →
-# 3.18 M) rounded up in the last stage, which holds most of the parameters.
+# `compact`: the stated 3.23 M budget at the paper's depth: the paper's widths × 0.3125
+# (20/40/80/160 → 3.18 M) rounded up in the last stage, which holds most of the parameters.
+# `cpu`: the same design (stem, four CBAM-ResNet stages, sigmoid head) sized for a laptop CPU: the
+# first stage halves the resolution (24 → 12 → 12 → 6 → 3), widths 16/32/64/128, blocks 1/2/2/1;
+# 25 MFLOP per patch against compact's 680 (benchmarks/bench_models.py measures what each step buys).
 PRESETS: dict[str, ModelConfig] = {
     "paper": ModelConfig(name="paper"),
     "compact": ModelConfig(name="compact", widths=(20, 40, 80, 162)),
+    "cpu": ModelConfig(
+        name="cpu", widths=(16, 32, 64, 128), blocks=(1, 2, 2, 1), strides=(2, 1, 2, 2)
+    ),
     "tiny": ModelConfig(name="tiny", widths=(8, 16, 16, 32), blocks=(1, 1, 1, 1)),
 }
 
 
-def model_config(preset: str = "compact", *, cnn: bool = False, **overrides: Any) -> ModelConfig:
-    """The named preset (`paper`, `compact`, `tiny`), optionally as its plain-CNN twin.
+def default_preset() -> str:
+    """`cpu` where JAX runs on the CPU, `compact` on an accelerator."""
+    return "cpu" if jax.default_backend() == "cpu" else "compact"
 
-    `overrides` replace fields (e.g. `dtype=jnp.bfloat16`, `channels="xyz"`) before the CNN twin is
-    derived, so the twin matches the overridden GA-CNN. A name ending in `-cnn` is the same as
-    `cnn=True`.
+
+def model_config(preset: str = "auto", *, cnn: bool = False, **overrides: Any) -> ModelConfig:
+    """The named preset (`paper`, `compact`, `cpu`, `tiny`), optionally as its plain-CNN twin.
+
+    `auto` is `default_preset()`. `overrides` replace fields (e.g. `dtype=jnp.bfloat16`,
+    `channels="xyz"`) before the CNN twin is derived, so the twin matches the overridden GA-CNN. A
+    name ending in `-cnn` is the same as `cnn=True`.
     """
     if preset.endswith("-cnn"):
         preset, cnn = preset[: -len("-cnn")], True
+    if preset == "auto":
+        preset = default_preset()
     if preset not in PRESETS:
         raise ValueError(f"unknown model preset {preset!r} (known: {sorted(PRESETS)})")
     config = PRESETS[preset].replace(**overrides)
@@ -331,14 +347,23 @@ def _conv(c_in: int, c_out: int, kernel: int, stride: int, config: ModelConfig, 
         (kernel, kernel),
         strides=stride,
         padding="SAME",
-        use_bias=False,
+        use_bias=config.fold_bn,
         dtype=config.compute_dtype,
         kernel_init=_he_normal,
         rngs=rngs,
     )
 
 
+class _Folded(nnx.Module):
+    """A BatchNorm folded into the convolution before it: the identity."""
+
+    def __call__(self, x: jax.Array, use_running_average: bool = True) -> jax.Array:
+        return x
+
+
 def _bn(c: int, config: ModelConfig, rngs: nnx.Rngs, zero_scale: bool = False):
+    if config.fold_bn:
+        return _Folded()
     return nnx.BatchNorm(
         c,
         momentum=config.bn_momentum,
@@ -544,6 +569,46 @@ def abstract_model(config: ModelConfig) -> GACNN:
     ~1 s for `paper` on 2 CPU cores.
     """
     return nnx.eval_shape(lambda: GACNN(config, rngs=_AbstractKeys(0)))  # type: ignore[arg-type]
+
+
+def _conv_bn_pairs(model: GACNN):
+    """Every (convolution, BatchNorm after it) of the model, in a fixed order."""
+    yield model.stem, model.stem_bn
+    for stage in model.stages:
+        for block in stage:
+            yield block.conv1, block.bn1
+            yield block.conv2, block.bn2
+            if block.proj is not None:
+                yield block.proj, block.proj_bn
+            if block.cbam is not None:
+                yield block.cbam.spatial.conv, block.cbam.spatial.bn
+
+
+def fold_batchnorm(model: GACNN) -> GACNN:
+    """The eval-mode model with each BatchNorm folded into its convolution (`fold_bn=True`).
+
+    BN(conv(x; W)) = conv(x; W·s) + (β − μ·s) with s = γ / √(σ² + ε) per output channel, so the
+    folded model predicts what `model(x, train=False)` does (to float rounding) with one pass over
+    each feature map fewer. For inference only: the running statistics are baked in.
+    """
+    if model.config.fold_bn:
+        return model
+    folded = GACNN(model.config.replace(fold_bn=True), rngs=_HostKeys(0))  # type: ignore[arg-type]
+    for (conv, bn), (new_conv, _) in zip(_conv_bn_pairs(model), _conv_bn_pairs(folded)):
+        scale = bn.scale[...] * jax.lax.rsqrt(bn.var[...] + bn.epsilon)
+        new_conv.kernel[...] = conv.kernel[...] * scale
+        new_conv.bias[...] = bn.bias[...] - bn.mean[...] * scale
+    for name in ("head",):
+        getattr(folded, name).kernel[...] = getattr(model, name).kernel[...]
+        getattr(folded, name).bias[...] = getattr(model, name).bias[...]
+    for stage, new_stage in zip(model.stages, folded.stages):
+        for block, new_block in zip(stage, new_stage):
+            if block.cbam is not None:
+                for fc in ("fc1", "fc2"):
+                    old, new = getattr(block.cbam.channel, fc), getattr(new_block.cbam.channel, fc)
+                    new.kernel[...] = old.kernel[...]
+                    new.bias[...] = old.bias[...]
+    return folded
 
 
 def class_activation_map(model: GACNN, patches: jax.Array) -> jax.Array:
