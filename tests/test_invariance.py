@@ -269,3 +269,36 @@ def test_results_unchanged_where_the_fixes_should_not_move_them(cliffs, curved_m
         mesh = cliffs[key] if isinstance(key, str) else curved_meshes[key]
         q = run(mesh, [(center, approach)]).q[0]
         assert abs(q - expected) <= 1e-3, (label, q, expected)
+
+
+def test_quarter_turns_keep_the_label_on_embedded_objects():
+    """The rot90 augmentation's premise (`patches.rotate_patches`, `TrainConfig.augment`): a grasp
+    turned by k·90° about its approach has the same q. Random grasps within 15° of the inward
+    normal on two embedded objects (curved and edged, 4096 faces each), at a random roll and its
+    three quarter turns. Tolerance from the measured roll spread: the discretisation of the pad's
+    45 spokes still turns with the pad (the stated median 0.005 and max 0.04)."""
+    from vacgrasp_jax.objects import default_objects
+    from vacgrasp_jax.sampling import sample_surface_grasps
+
+    objects = default_objects()
+    deltas = []
+    for i, name in enumerate(("can", "cross")):
+        mesh = in_bucket(trimesh.Trimesh(*_arrays(objects[name]), process=False))
+        centers, approaches = sample_surface_grasps(
+            trimesh.Trimesh(*_arrays(objects[name]), process=False), BATCH // 4, seed=i,
+            cone_angle=math.radians(15),
+        )  # fmt: skip
+        roll0 = np.random.default_rng(i).uniform(0, 2 * math.pi, BATCH // 4)
+        grasps = [(c, d) for c, d in zip(centers, approaches)] * 4
+        rolls = np.concatenate([roll0 + k * math.pi / 2 for k in range(4)])
+        q = run(mesh, grasps, rolls=rolls).q.reshape(4, -1)
+        deltas.append(np.abs(q[1:] - q[0]).ravel())
+    deltas = np.concatenate(deltas)
+    print(f"quarter turns: median |Δq| {np.median(deltas):.4f}, max {deltas.max():.4f}")
+    assert np.median(deltas) <= 0.005 and deltas.max() <= 0.04
+
+
+def _arrays(mesh):
+    """Vertices and faces of a `Mesh`'s valid triangles."""
+    triangles = np.asarray(mesh.triangles)[np.asarray(mesh.valid)].reshape(-1, 3)
+    return triangles, np.arange(len(triangles)).reshape(-1, 3)

@@ -18,6 +18,7 @@ from vacgrasp_jax.patches import (
     empty_patch,
     patch_from_points,
     patches_from_points,
+    rotate_patches,
 )
 from vacgrasp_jax.types import Gripper
 
@@ -114,6 +115,27 @@ def test_frame_and_roll_orient_the_grid():
     i, j = np.meshgrid(np.arange(PATCH_SIZE), np.arange(PATCH_SIZE), indexing="ij")
     np.testing.assert_allclose(rolled[2, PATCH_SIZE - 1 - j, i], reference[2, i, j], atol=1e-6)
     np.testing.assert_allclose(rolled[0, PATCH_SIZE - 1 - j, i], reference[1, i, j], atol=1e-6)
+
+
+def test_quarter_turns_of_a_patch_are_the_patches_at_the_turned_rolls():
+    """`rotate_patches(p, k)` is the patch the builder makes at roll + k·90°, on a rendered scene
+    (a box with a step, seen obliquely: empty cells, a band edge), at two rolls, per-patch turns."""
+    meshes = [
+        _box([-0.05, -0.05, 0.0], [0.05, 0.05, 0.02]),
+        _box([0.0, -0.05, 0.02], [0.05, 0.05, 0.03]),
+    ]
+    points, valid = _cloud(meshes, eye=np.array([0.15, -0.1, 0.5]), target=np.zeros(3))
+    approach = jnp.array([0.2, -0.1, -1.0])
+    center = jnp.array([0.005, 0.004, 0.02])
+    for roll in (0.0, 0.7):
+        rolls = roll + np.arange(4) * np.pi / 2
+        frames = jnp.stack([frame_from_approach(approach, r) for r in rolls])
+        patches = patches_from_points(points, valid, jnp.tile(center, (4, 1)), frames, GRIPPER)
+        assert float(jnp.ptp(patches[0, 2])) > 0.005  # the step is in view
+        turned = rotate_patches(jnp.tile(patches[:1], (4, 1, 1, 1)), jnp.arange(4))
+        np.testing.assert_allclose(np.asarray(turned), np.asarray(patches), atol=1e-6)
+        assert float(jnp.abs(patches[1] - patches[0]).max()) > 0.005  # the turn moved something
+        np.testing.assert_allclose(rotate_patches(patches[1:2], 3), patches[:1], atol=1e-6)
 
 
 def test_vmap_equals_loop():

@@ -42,7 +42,14 @@ import numpy as np
 
 from vacgrasp_jax.types import Gripper
 
-__all__ = ["PATCH_SIZE", "cell_centers", "empty_patch", "patch_from_points", "patches_from_points"]
+__all__ = [
+    "PATCH_SIZE",
+    "cell_centers",
+    "empty_patch",
+    "patch_from_points",
+    "patches_from_points",
+    "rotate_patches",
+]
 
 PATCH_SIZE = 24
 
@@ -137,3 +144,30 @@ def patches_from_points(
       (n_grasps, 3, PATCH_SIZE, PATCH_SIZE).
     """
     return _binned(points, valid, centers, frames, gripper)
+
+
+def rotate_patches(patches: jax.Array, quarter_turns: jax.Array | int) -> jax.Array:
+    """Patches of the same grasps at the roll + k·90° (`frame_from_approach`'s roll), exactly.
+
+    A roll of +90° maps the GCS axes x' = y, y' = −x, so a point at cell (row y, col x) moves to
+    (row −x, col y): the image turns a quarter counter-clockwise (`rot90` on the row and column
+    axes) and the channels become x' = y, y' = −x. The cells' centres are symmetric about the pad
+    centre, so empty cells (filled with their centres, `empty_patch`) map onto empty cells. Under
+    the roll-invariant quality (`Gripper.wrench_frame="contact"`) the turned patch keeps its label:
+    the augmentation of `train.TrainConfig.augment`.
+
+    Args:
+      patches: (..., 3, 24, 24) x, y, z channels.
+      quarter_turns: k, an int or an integer array broadcast against the leading axes (one turn
+        per patch in a batch (B,)).
+    Returns:
+      The turned patches, same shape.
+    """
+    patches = jnp.asarray(patches)
+    k = jnp.asarray(quarter_turns) % 4
+    turned = [patches]
+    for _ in range(3):
+        x, y, z = turned[-1][..., 0, :, :], turned[-1][..., 1, :, :], turned[-1][..., 2, :, :]
+        turned.append(jnp.rot90(jnp.stack([y, -x, z], axis=-3), 1, axes=(-2, -1)))
+    choice = k.reshape(k.shape + (1,) * (patches.ndim - k.ndim))
+    return jnp.select([choice == i for i in range(4)], turned)
