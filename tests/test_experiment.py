@@ -49,6 +49,17 @@ def test_synthesise_and_train_in_one_process(experiment, tmp_path):
     assert q.shape == (4,) and np.all((np.asarray(q) > 0) & (np.asarray(q) < 1))
 
 
+def test_turned_patches_need_roll_invariant_labels():
+    literal = config_from_dict(
+        {**EXPERIMENT, "gripper": {"wrench_frame": "pad"}}, schema=TrainExperiment
+    )
+    with pytest.raises(ValueError, match="wrench_frame = 'contact'"):
+        _SynthesisStream(literal)
+    plain = {**EXPERIMENT, "gripper": {"wrench_frame": "pad"}}
+    plain["train"] = {**EXPERIMENT["train"], "augment": "none"}
+    assert _SynthesisStream(config_from_dict(plain, schema=TrainExperiment)).names
+
+
 def test_unknown_network_is_a_config_error():
     with pytest.raises(ConfigError, match="networks"):
         config_from_dict({**EXPERIMENT, "networks": ["resnet"]}, schema=TrainExperiment)
@@ -67,7 +78,12 @@ def test_cli_models_prints_counts(capsys):
 def test_cli_evaluate_rejects_bad_runs(capsys, tmp_path):
     from vacgrasp_jax.cli import main
 
-    assert main(["evaluate", "--run", "nofolder", "--data", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
+    assert (
+        main(
+            ["evaluate", "--run", "nofolder", "--data", str(tmp_path), "--out", str(tmp_path / "r")]
+        )
+        == 2
+    )
     assert "expected NAME=RUN_FOLDER" in capsys.readouterr().err
     code = main(["evaluate", "--run", f"a={tmp_path / 'missing'}", "--data", str(tmp_path), "--out", str(tmp_path / "r")])  # fmt: skip
     err = capsys.readouterr().err.strip().splitlines()

@@ -90,6 +90,10 @@ def test_recipes_resolve():
         TrainConfig(recipe="sgd").resolved()
     with pytest.raises(ValueError, match="min_q"):
         TrainConfig(min_q=1.5).resolved()
+    with pytest.raises(ValueError, match="augment"):
+        TrainConfig(augment="flip").resolved()
+    # "auto" names the concrete preset once resolved (saved with the run): cpu on this machine
+    assert TrainConfig().resolved().preset == "cpu"
 
 
 def test_pad_batch_weights():

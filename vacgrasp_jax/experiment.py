@@ -52,16 +52,20 @@ class DataConfig:
     Attributes:
       source: "synthesize" (straight from the synthesis kernels, no files) or a dataset folder.
       val_units: units of the test objects synthesised once for validation ("synthesize").
+      val_grasps: validate on at most this many kept test grasps, a fixed seeded sample across
+        the test objects (dataset folders; 0: the whole test split).
       prefetch: batches synthesised ahead of the training step ("synthesize").
     """
 
     source: str = "synthesize"
     val_units: int = 4
+    val_grasps: int = 0
     prefetch: int = 2
 
     def __post_init__(self):
         _require(bool(self.source.strip()), "source", "must not be empty")
         _require(self.val_units >= 1, "val_units", f"must be >= 1, got {self.val_units}")
+        _require(self.val_grasps >= 0, "val_grasps", f"must be >= 0, got {self.val_grasps}")
         _require(self.prefetch >= 1, "prefetch", f"must be >= 1, got {self.prefetch}")
 
     @property
@@ -102,6 +106,7 @@ class _SynthesisStream:
         meshes, _ = load_objects(self.config)
         self.names = list(meshes)
         self.synth = Synthesizer(self.config, meshes)
+        _check_augment(experiment, experiment.gripper.wrench_frame)
         split = split_objects(self.names, self.config)
         self.train_ids = [i for i, n in enumerate(self.names) if split[n] == "train"]
         self.test_ids = [i for i, n in enumerate(self.names) if split[n] == "test"]
@@ -152,6 +157,16 @@ class _SynthesisStream:
         return [_as_batch(records) for unit in units for records, _ in self.synth.run([unit])]
 
 
+def _check_augment(experiment: TrainExperiment, wrench_frame: str) -> None:
+    """Turned patches keep their labels only under the roll-invariant quality."""
+    if experiment.train.augment == "rot90" and wrench_frame != "contact":
+        raise ValueError(
+            f"train.augment = 'rot90' needs labels of gripper.wrench_frame = 'contact' (q does not "
+            f"depend on the roll); the data has wrench_frame = {wrench_frame!r}: set "
+            "train.augment = 'none'"
+        )
+
+
 class _DatasetStream:
     """Batches of a dataset folder's train split; validation on its test split."""
 
@@ -161,6 +176,9 @@ class _DatasetStream:
         self.batch = experiment.train.resolved().batch_size
         self.min_q = experiment.train.min_q
         self.seed = experiment.seed
+        self.val_grasps = experiment.data.val_grasps
+        frame = (self.train.config or {}).get("gripper", {}).get("wrench_frame", "contact")
+        _check_augment(experiment, frame)
         self.per_epoch = self.train.n_batches(self.batch, min_q=self.min_q, drop_last=True)
         if self.per_epoch == 0:
             raise ValueError(
@@ -182,7 +200,16 @@ class _DatasetStream:
             test = open_dataset(self.path, split="test")
         except ValueError:
             return []
-        return [_as_batch(r) for r in test.iter_batches(1024, min_q=self.min_q)]
+        if not self.val_grasps:
+            return [_as_batch(r) for r in test.iter_batches(1024, min_q=self.min_q)]
+        batches, left = [], self.val_grasps
+        for records in test.iter_batches(1024, shuffle_seed=self.seed, min_q=self.min_q):
+            patches, q = _as_batch(records)
+            batches.append((patches[:left], q[:left]))
+            left -= len(batches[-1][1])
+            if left <= 0:
+                break
+        return batches
 
 
 def run_experiment(

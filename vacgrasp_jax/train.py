@@ -46,7 +46,15 @@ from flax import nnx, struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from vacgrasp_jax.checkpoint import CheckpointError, RunCheckpoints, read_configs
-from vacgrasp_jax.models import GACNN, ModelConfig, abstract_model, create_model, model_config
+from vacgrasp_jax.models import (
+    GACNN,
+    ModelConfig,
+    abstract_model,
+    create_model,
+    default_preset,
+    model_config,
+)
+from vacgrasp_jax.patches import rotate_patches
 
 Batch = tuple[Any, Any]  # (patches (B, 3, 24, 24) float32 [m], q (B,) float32)
 
@@ -69,6 +77,7 @@ RECIPES: dict[str, dict[str, Any]] = {
     ),
 }
 _SCHEDULES = ("constant", "cosine")
+AUGMENTATIONS = ("none", "rot90")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,7 +85,8 @@ class TrainConfig:
     """A training run. Fields left `None` come from the recipe (`resolved()`).
 
     Attributes:
-      preset: model preset used when `train` gets no model config (`models.PRESETS`).
+      preset: model preset used when `train` gets no model config (`models.PRESETS`); "auto"
+        (the default) resolves to `models.default_preset()`: `cpu` on a CPU, `compact` otherwise.
       recipe: "default" or "paper" (module docstring).
       learning_rate: peak Adam learning rate.
       batch_size: patches per step (global, split over local devices).
@@ -91,10 +101,13 @@ class TrainConfig:
       log_every: progress line and metrics record every this many steps.
       seed: parameter initialisation and dropout randomness.
       min_q: grasps with q ≤ min_q get zero weight in loss and validation (IV-H).
+      augment: "rot90": each training patch turned by a random multiple of 90° about the
+        approach (`patches.rotate_patches`), the same grasp at another roll, which keeps its label
+        under the roll-invariant quality (`Gripper.wrench_frame="contact"`, the default); "none".
       tensorboard: also write TensorBoard scalars when `tensorboardX` is installed.
     """
 
-    preset: str = "compact"
+    preset: str = "auto"
     recipe: str = "default"
     learning_rate: float | None = None
     batch_size: int | None = None
@@ -109,6 +122,7 @@ class TrainConfig:
     log_every: int = 50
     seed: int = 0
     min_q: float = 0.3
+    augment: str = "rot90"
     tensorboard: bool = True
 
     def resolved(self) -> TrainConfig:
@@ -125,6 +139,8 @@ class TrainConfig:
             filled["warmup_steps"] = (
                 max(1, self.steps // 20) if filled["schedule"] == "cosine" else 0
             )
+        if self.preset == "auto":
+            filled["preset"] = default_preset()
         config = dataclasses.replace(self, **filled)
         checks = {
             "learning_rate": config.learning_rate > 0 and math.isfinite(config.learning_rate),
@@ -139,6 +155,7 @@ class TrainConfig:
             "keep_checkpoints": config.keep_checkpoints >= 1,
             "log_every": config.log_every >= 1,
             "min_q": 0 <= config.min_q < 1,
+            "augment": config.augment in AUGMENTATIONS,
         }
         for field, ok in checks.items():
             if not ok:
@@ -253,6 +270,9 @@ def _steps(model_cfg: ModelConfig, cfg: TrainConfig) -> tuple[Callable, Callable
 
     def train_step(state: TrainState, patches, q, weight):
         dropout_key = jax.random.fold_in(state.key, state.step)
+        if cfg.augment == "rot90":
+            turns = jax.random.randint(jax.random.fold_in(dropout_key, 1), q.shape, 0, 4)
+            patches = rotate_patches(patches, turns)
 
         def loss_fn(params):
             # copy: the Variables in `state` belong to the jit trace, BN updates happen under grad
