@@ -325,3 +325,27 @@ def test_data_parallel_two_devices_matches_one(tmp_path):
     leaves = [np.asarray(x).ravel() for x in jax.tree.leaves(nnx.to_pure_dict(one.state.params))]
     np.testing.assert_allclose(two["params"], np.concatenate(leaves), rtol=1e-4, atol=1e-5)
     assert two["val_mse"] == pytest.approx(one.last_val["val_mse"], rel=1e-4)
+
+
+def test_bundled_weights_load_and_predict_as_their_run(reference_run, tmp_path):
+    """A run written as bundled weights (NumPy arrays, configs, meta) restores to the same model:
+    the same q̂, bit for bit, on the check patches recorded in its meta.json."""
+    from vacgrasp_jax.checkpoint import _load_bundled, bundle_model, check_patches
+
+    folder = bundle_model(reference_run.out_dir, "gacnn", dest=tmp_path / "gacnn", extra={"x": 1})
+    run = load_model(reference_run.out_dir)
+    bundled = _load_bundled("gacnn", folder)
+    patches = check_patches()
+    np.testing.assert_array_equal(bundled.predict_numpy(patches), run.predict_numpy(patches))
+    assert bundled.meta["check_predictions"] == np.asarray(run.predict(patches)).tolist()
+    assert bundled.model_config == run.model_config and bundled.meta["x"] == 1
+    assert bundled.step == run.step
+
+
+def test_load_model_by_name_errors(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(CheckpointError, match="neither a bundled model"):
+        load_model("resnet")
+    monkeypatch.setattr("vacgrasp_jax.checkpoint.WEIGHTS_DIR", tmp_path / "none")
+    with pytest.raises(CheckpointError, match="not shipped"):
+        load_model("cnn")

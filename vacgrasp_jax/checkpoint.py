@@ -340,16 +340,25 @@ class Predictor:
         return out
 
 
-def load_model(checkpoint_dir: str | Path, which: str = "best") -> Predictor:
-    """Restore a trained model from a run directory (or its `checkpoints/` folder).
+def load_model(name_or_dir: str | Path, which: str = "best") -> Predictor:
+    """A trained model by bundled name (`"gacnn"`, `"cnn"`: `BUNDLED`) or from a run directory.
 
-    which: "best" (lowest validation MSE; falls back to "latest", with a warning, when the run never
-      validated) or "latest". Raises `CheckpointError` with a one-line reason when the directory,
-      its configs or the checkpoint are missing, truncated or do not fit the saved model config.
+    A name is looked up among the weights shipped in the package (`bundled_models()`) unless a
+    directory of that name exists here. A run directory (or its `checkpoints/` folder) is restored
+    from its Orbax checkpoint; which: "best" (lowest validation MSE; falls back to "latest", with a
+    warning, when the run never validated) or "latest". Raises `CheckpointError` with a one-line
+    reason when the name is unknown, or the directory, its configs or the checkpoint are missing,
+    truncated or do not fit the saved model config.
     """
     if which not in ("best", "latest"):
         raise ValueError(f"which must be 'best' or 'latest', got {which!r}")
-    root = checkpoint_root(checkpoint_dir)
+    if isinstance(name_or_dir, str) and name_or_dir in BUNDLED and not Path(name_or_dir).exists():
+        return _load_bundled(name_or_dir)
+    root = checkpoint_root(name_or_dir)
+    if not root.is_dir() and isinstance(name_or_dir, str) and "/" not in name_or_dir:
+        raise CheckpointError(
+            f"{name_or_dir}: neither a bundled model ({', '.join(BUNDLED)}) nor a run directory"
+        )
     model_cfg, train_cfg = read_configs(root)
     checkpoints = RunCheckpoints(root, read_only=True)
     try:
@@ -371,3 +380,102 @@ def load_model(checkpoint_dir: str | Path, which: str = "best") -> Predictor:
     state = restored["model"]
     model = nnx.merge(graphdef, state["params"], state["batch_stats"])
     return Predictor(model_cfg, train_cfg, int(step), dict(restored["meta"]), model)
+
+
+# ----------------------------------------------------------------------------------------------
+# Weights shipped in the package: vacgrasp_jax/weights/<name>/{model_config.json, meta.json,
+# weights.npz}. NumPy arrays by their path in the model's state, so no Orbax layout is needed to
+# read them; `meta.json` holds the train config, the step, the validation metrics and the hash of
+# the dataset's manifest the run trained on.
+
+BUNDLED = ("gacnn", "cnn")
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+_WEIGHTS_FILE = "weights.npz"
+_META_FILE = "meta.json"
+
+
+def _state_arrays(model: nnx.Module) -> dict[str, np.ndarray]:
+    _, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    leaves = jax.tree_util.tree_flatten_with_path({"params": params, "batch_stats": batch_stats})[0]
+    return {jax.tree_util.keystr(path): np.asarray(leaf) for path, leaf in leaves}
+
+
+def bundled_models() -> dict[str, dict[str, Any]]:
+    """The shipped models' `meta.json` records, by name (empty where none is shipped)."""
+    return {
+        name: _read_json(WEIGHTS_DIR / name / _META_FILE)
+        for name in BUNDLED
+        if (WEIGHTS_DIR / name / _META_FILE).is_file()
+    }
+
+
+def bundle_model(
+    run_dir: str | Path,
+    name: str,
+    *,
+    dest: str | Path | None = None,
+    which: str = "best",
+    extra: dict[str, Any] | None = None,
+) -> Path:
+    """Write a run's checkpoint as the bundled model `name` (into the package unless `dest`).
+
+    `extra` is merged into `meta.json` (the dataset's manifest hash, held-out metrics, ...).
+    Returns the folder written.
+    """
+    predictor = load_model(run_dir, which=which)
+    folder = Path(dest) if dest is not None else WEIGHTS_DIR / name
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / _WEIGHTS_FILE, "wb") as f:
+        np.savez(f, **_state_arrays(predictor.model))
+    _write_json(folder / MODEL_CONFIG_FILE, predictor.model_config.to_dict())
+    meta = {
+        "name": name,
+        "step": predictor.step,
+        "train_config": predictor.train_config,
+        "checkpoint": predictor.meta,
+        # q̂ of the run itself on `check_patches()`: the shipped weights must reproduce these
+        "check_predictions": np.asarray(predictor.predict(check_patches())).tolist(),
+        **(extra or {}),
+    }
+    _write_json(folder / _META_FILE, _jsonable(meta))
+    return folder
+
+
+def check_patches(n: int = 16) -> np.ndarray:
+    """(n, 3, 24, 24) fixed patches (tilted planes with bumps over the pad) to compare models on."""
+    rng = np.random.default_rng(20261216)
+    u = np.linspace(-0.025, 0.025, 24, dtype=np.float32)
+    x, y = np.meshgrid(u, u, indexing="xy")
+    tilt = rng.uniform(-0.6, 0.6, (n, 2, 1, 1)).astype(np.float32)
+    z = tilt[:, 0] * x + tilt[:, 1] * y + rng.normal(0, 0.002, (n, 24, 24)).astype(np.float32)
+    xy = np.broadcast_to(np.stack([x, y]), (n, 2, 24, 24))
+    return np.concatenate([xy, z[:, None]], axis=1).astype(np.float32)
+
+
+def _jsonable(value: Any) -> Any:
+    return json.loads(json.dumps(value, default=lambda v: np.asarray(v).tolist()))
+
+
+def _load_bundled(name: str, folder: Path | None = None) -> Predictor:
+    folder = folder if folder is not None else WEIGHTS_DIR / name
+    if not (folder / _WEIGHTS_FILE).is_file():
+        raise CheckpointError(f"bundled model {name!r}: not shipped with this installation")
+    model_cfg = ModelConfig.from_dict(_read_json(folder / MODEL_CONFIG_FILE))
+    meta = _read_json(folder / _META_FILE)
+    abstract = abstract_model(model_cfg)
+    graphdef, params, batch_stats = nnx.split(abstract, nnx.Param, nnx.BatchStat)
+    target = {"params": params, "batch_stats": batch_stats}
+    paths, treedef = jax.tree_util.tree_flatten_with_path(target)
+    with np.load(folder / _WEIGHTS_FILE) as stored:
+        keys = [jax.tree_util.keystr(path) for path, _ in paths]
+        if set(keys) != set(stored.files):
+            raise CheckpointError(f"{folder / _WEIGHTS_FILE}: does not fit {MODEL_CONFIG_FILE}")
+        leaves = []
+        for key, (_, leaf) in zip(keys, paths):
+            array = stored[key]
+            if array.shape != leaf.shape:
+                raise CheckpointError(f"{folder / _WEIGHTS_FILE}: {key} has shape {array.shape}")
+            leaves.append(jnp.asarray(array))
+    state = jax.tree_util.tree_unflatten(treedef, leaves)
+    model = nnx.merge(graphdef, state["params"], state["batch_stats"])
+    return Predictor(model_cfg, meta.get("train_config", {}), int(meta["step"]), meta, model)
