@@ -22,7 +22,7 @@ from vacgrasp_jax.pad import pad_layout
 from vacgrasp_jax.quality import GraspDetails, grasp_details
 from vacgrasp_jax.types import Gripper, Mesh, Settings
 
-__all__ = ["crop_mesh", "plot_grasp"]
+__all__ = ["crop_mesh", "plot_grasp", "plot_learning_curves"]
 
 REG_V_COLOR = "#2ca02c"  # green: contact triangles inside Reg.V
 OUTER_COLOR = "#ff9f1c"  # orange: contact triangles outside Reg.V
@@ -210,3 +210,49 @@ def plot_grasp(
     if path is not None:
         fig.savefig(path, format="png")
     return fig
+
+
+def read_learning_curve(run_dir: str | Path) -> dict[str, np.ndarray]:
+    """A run's validation records (metrics.jsonl) as arrays: patches seen, val R², MSE, MAE, time.
+
+    Patches seen = step × the run's batch size; a resumed run's repeated steps keep the last record.
+    """
+    import json
+
+    run_dir = Path(run_dir)
+    batch = json.loads((run_dir / "checkpoints" / "train_config.json").read_text())["batch_size"]
+    records = {}
+    with open(run_dir / "metrics.jsonl") as f:
+        for line in f:
+            record = json.loads(line)
+            if record.get("kind") == "val":
+                records[record["step"]] = record
+    steps = sorted(records)
+    return {
+        "patches": np.array(steps, float) * batch,
+        "r2": np.array([records[s]["val_r2"] for s in steps], float),
+        "mse": np.array([records[s]["val_mse"] for s in steps], float),
+        "mae": np.array([records[s]["val_mae"] for s in steps], float),
+    }
+
+
+def plot_learning_curves(runs: dict[str, str | Path], path: str | Path, *, title: str = "") -> Path:
+    """Validation R² and MSE against patches seen, every run on the same two axes; a PNG."""
+    figure = Figure(figsize=(10, 4), layout="constrained")
+    FigureCanvasAgg(figure)
+    ax_r2, ax_mse = figure.subplots(1, 2)
+    for label, run_dir in runs.items():
+        curve = read_learning_curve(run_dir)
+        ax_r2.plot(curve["patches"], curve["r2"], marker=".", label=label)
+        ax_mse.plot(curve["patches"], curve["mse"], marker=".", label=label)
+    for ax, name in ((ax_r2, "validation R²"), (ax_mse, "validation MSE")):
+        ax.set_xlabel("training patches seen")
+        ax.set_ylabel(name)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    ax_mse.set_yscale("log")
+    if title:
+        figure.suptitle(title)
+    path = Path(path)
+    figure.savefig(path, dpi=120)
+    return path
