@@ -335,6 +335,22 @@ def test_shipped_experiments_load():
     assert paper.grasps.count >= 100_000
 
 
+def test_ycb_bench_split_holds_out_every_nsvr_class(ycb_bench_dir):
+    """The learned model's dataset holds out objects of every class (Table I) for the clutter
+    benchmark, by our NSVR (eq. 14) of the meshes themselves."""
+    from vacgrasp_jax.meshes import load_mesh, nsvr, nsvr_class
+
+    cfg = load_config(REPO / "experiments" / "ycb_bench.toml")
+    assert cfg.grasps.count >= 200_000
+    classes = {}
+    for name in cfg.split.test_objects:
+        classes.setdefault(
+            nsvr_class(nsvr(load_mesh(ycb_bench_dir / f"{name}.obj", budget=False))), []
+        ).append(name)
+    assert set(classes) == {"Basic", "Typical", "Complex"}, classes
+    assert len(list(ycb_bench_dir.glob("*.obj"))) - len(cfg.split.test_objects) >= 25
+
+
 def test_table_can_be_left_out_of_the_scene():
     from vacgrasp_jax.synthesis import Synthesizer, load_objects
 
