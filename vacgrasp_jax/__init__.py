@@ -15,6 +15,7 @@ from vacgrasp_jax.camera import (
 from vacgrasp_jax.checkpoint import CheckpointError, Predictor, load_model
 from vacgrasp_jax.config import ConfigError, SynthesisConfig, config_to_dict, load_config
 from vacgrasp_jax.dataset import DatasetError, DatasetWriter, open_dataset
+from vacgrasp_jax.export import ExportError, check_onnx, export_onnx
 from vacgrasp_jax.meshes import (
     MeshError,
     MeshWarning,
@@ -35,6 +36,7 @@ from vacgrasp_jax.models import (
     model_config,
 )
 from vacgrasp_jax.objects import OBJECT_NAMES, default_objects, make_object
+from vacgrasp_jax.onnx_predictor import OnnxModelError, OnnxPredictor
 from vacgrasp_jax.pad import PadLayout, pad_layout
 from vacgrasp_jax.patches import PATCH_SIZE, empty_patch, patch_from_points, patches_from_points
 from vacgrasp_jax.projection import project_pad
@@ -55,6 +57,7 @@ __all__ = [
     "ConfigError",
     "DatasetError",
     "DatasetWriter",
+    "ExportError",
     "GraspDetails",
     "GraspMatrix",
     "GraspResult",
@@ -64,6 +67,8 @@ __all__ = [
     "MeshWarning",
     "ModelConfig",
     "Observation",
+    "OnnxModelError",
+    "OnnxPredictor",
     "PadContact",
     "PadLayout",
     "Predictor",
@@ -73,6 +78,7 @@ __all__ = [
     "SynthesisConfig",
     "TrainConfig",
     "add_depth_noise",
+    "check_onnx",
     "class_activation_map",
     "config_to_dict",
     "create_model",
@@ -81,6 +87,7 @@ __all__ = [
     "describe",
     "enable_compilation_cache",
     "empty_patch",
+    "export_onnx",
     "grasp_details",
     "grasp_matrix",
     "grasp_quality",
