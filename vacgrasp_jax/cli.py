@@ -1,4 +1,5 @@
-"""The `vacgrasp` command line: thin wrappers over the library (quality, objects, show-grasp, demo).
+"""The `vacgrasp` command line: thin wrappers over the library (quality, objects, show-grasp, demo,
+synthesize, train, models, evaluate, export).
 
 Every failure ends as one line `vacgrasp: error: …` on stderr: exit code 2 for bad input (arguments,
 mesh files, object names, output folders), 1 for failures while computing, 130 on Ctrl-C.
@@ -85,6 +86,16 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _nonnegative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
     return value
 
 
@@ -617,6 +628,76 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from vacgrasp_jax.checkpoint import CheckpointError, load_model
+    from vacgrasp_jax.export import (
+        EXTRA_HINT,
+        ExportError,
+        check_onnx,
+        check_patches,
+        export_onnx,
+        require_onnx,
+    )
+    from vacgrasp_jax.onnx_predictor import OnnxModelError
+
+    try:
+        require_onnx()
+        if args.check:
+            import onnxruntime  # noqa: F401
+    except ExportError as error:
+        raise CliError(str(error)) from None
+    except ImportError:
+        raise CliError(f"--check needs onnxruntime (--check 0 skips it): {EXTRA_HINT}") from None
+    path = _writable_file(Path(args.onnx), "--onnx")
+    try:
+        predictor = load_model(args.model, which=args.which)
+    except CheckpointError as error:
+        raise CliError(str(error)) from None
+    try:
+        export_onnx(predictor, path)
+    except ExportError as error:
+        raise CliError(str(error)) from None
+    config = predictor.model_config
+    info = {
+        "onnx": str(path),
+        "model": args.model,
+        "network": "GA-CNN" if config.cbam else "CNN",
+        "preset": config.name,
+        "step": predictor.step,
+        "bytes": path.stat().st_size,
+        "checked_patches": args.check,
+        "max_abs_diff": None,
+    }
+    if args.check:
+        try:
+            diff = check_onnx(predictor, path, check_patches(args.check))
+        except OnnxModelError as error:
+            raise CliError(str(error), EXIT_RUNTIME) from None
+        info["max_abs_diff"] = diff
+        # A guard against a wrong graph, not a precision claim (float32 agrees to ~1e-7); the
+        # ONNX graph computes in float32 where a bf16 model's JAX forward does not.
+        tolerance = 1e-4 if config.dtype == "float32" else 5e-2
+        if not diff <= tolerance:
+            raise CliError(
+                f"{path}: ONNX Runtime and JAX differ by {diff:.3g} on {args.check} patches "
+                f"(tolerance {tolerance:g}); the file is written, but do not deploy it",
+                EXIT_RUNTIME,
+            )
+    if args.json:
+        print(json.dumps(info))
+    else:
+        check = (
+            f"; ONNX Runtime vs JAX on {args.check} patches: max |Δq̂| {info['max_abs_diff']:.2g}"
+            if args.check
+            else ""
+        )
+        print(
+            f"{path}: {info['network']} {config.name}, step {predictor.step}, "
+            f"{info['bytes'] / 1e6:.2f} MB, input patches (B, 3, 24, 24) -> q_hat (B,){check}"
+        )
+    return 0
+
+
 def _add_pose(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "mesh",
@@ -756,6 +837,24 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--which", choices=("best", "latest"), default="best", help="checkpoint")
     ev.add_argument("--seed", type=int, default=0, help="seed of the map's camera noise")
     ev.set_defaults(run=_cmd_evaluate)
+
+    export = add_command(
+        "export", help="write a trained network as ONNX, to run without JAX (the onnx extra)"
+    )
+    export.add_argument(
+        "--model", required=True, help="run folder of a trained network (as `evaluate --run`)"
+    )
+    export.add_argument("--onnx", required=True, metavar="FILE", help="ONNX file to write")
+    export.add_argument("--which", choices=("best", "latest"), default="best", help="checkpoint")
+    export.add_argument(
+        "--check",
+        type=_nonnegative_int,
+        default=32,
+        metavar="N",
+        help="compare ONNX Runtime with JAX on N synthetic patches (default 32; 0: skip)",
+    )
+    export.add_argument("--json", action="store_true", help="print one JSON object")
+    export.set_defaults(run=_cmd_export)
     return parser
 
 
