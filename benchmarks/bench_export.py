@@ -14,7 +14,7 @@ shared CPU only the same run's two columns compare; `max |Δq̂|` is over the ba
 
 ONNX Runtime's session: `--threads` intra-op threads (default: this machine's cores, as
 `os.cpu_count()` reports them), one inter-op thread, sequential execution, graph optimisation
-`--optimization` (default "all"). XLA's CPU client uses every core by itself.
+`--optimization` (default "all"), idle threads spin-waiting unless `--no-spinning`. XLA's CPU client uses every core by itself.
 """
 
 from __future__ import annotations
@@ -48,12 +48,12 @@ def _calls_per_second(run, min_time: float) -> float:
 
 def bench_network(
     config, batches: list[int], repeats: int, min_time: float, threads: int, optimization: str,
-    folder: Path,
+    spinning: bool, folder: Path,
 ) -> list[dict]:  # fmt: skip
     model = create_model(config, seed=0)
     predictor = Predictor(config, {}, 0, {}, model)
     path = export_onnx(model, folder / f"{config.name}.onnx")
-    session = OnnxPredictor(path, threads=threads, optimization=optimization)
+    session = OnnxPredictor(path, threads=threads, optimization=optimization, spinning=spinning)
     rows = []
     for batch in batches:
         patches = check_patches(batch, seed=batch)
@@ -101,6 +101,9 @@ def main() -> None:
         "--threads", type=int, default=os.cpu_count() or 1, help="ORT intra-op threads"
     )
     parser.add_argument("--optimization", choices=OPTIMIZATION_LEVELS, default="all")
+    parser.add_argument(
+        "--no-spinning", action="store_true", help="ORT threads do not spin-wait between tasks"
+    )
     args = parser.parse_args()
     require_onnx()
     import onnxruntime
@@ -117,7 +120,7 @@ def main() -> None:
     print(
         f"jax {jax.__version__} ({jax.default_backend()}), onnxruntime {onnxruntime.__version__}; "
         f"{os.cpu_count()} cores; ORT: {args.threads} intra-op threads, 1 inter-op, sequential, "
-        f"optimisation {args.optimization!r}; median of {args.repeats} repeats of >= {args.min_time} s",
+        f"optimisation {args.optimization!r}, spinning {'off' if args.no_spinning else 'on'}; median of {args.repeats} repeats of >= {args.min_time} s",
         flush=True,
     )
     rows = []
@@ -127,7 +130,7 @@ def main() -> None:
                 config = model_config(name, cnn=cnn)
                 rows += bench_network(
                     config, batches, args.repeats, args.min_time, args.threads, args.optimization,
-                    Path(folder),
+                    not args.no_spinning, Path(folder),
                 )  # fmt: skip
     print(
         "\n| preset | network | batch | JAX (jit) patches/s | ONNX Runtime patches/s | ORT / JAX | max abs diff |"

@@ -11,7 +11,8 @@ ONNX Runtime's CPU speed depends mostly on two session options, both set here: t
 thread count (`threads`; ONNX Runtime's default, 0, takes one thread per physical core, which
 oversubscribes a machine shared with other work) and the graph optimisation level: "basic" folds
 constants and each BatchNorm into its convolution, "extended" also fuses the activations into the
-convolutions, "all" (the default) also moves convolutions to the blocked NCHWc layout.
+convolutions, "all" (the default) also moves convolutions to the blocked NCHWc layout. Idle
+intra-op threads spin-wait for work unless `spinning=False`.
 """
 
 from __future__ import annotations
@@ -56,12 +57,15 @@ class OnnxPredictor:
         *,
         threads: int | None = None,
         optimization: str = "all",
+        spinning: bool = True,
         providers: list[str] | None = None,
     ):
         """Open `path`.
 
         threads: intra-op threads (None: ONNX Runtime's default, one per physical core).
         optimization: graph optimisation level, one of "disable", "basic", "extended", "all".
+        spinning: let idle intra-op threads spin-wait for the next task (ONNX Runtime's default);
+          False frees the cores between calls, for a CPU shared with other work.
         providers: execution providers (default: the CPU).
         """
         try:
@@ -84,6 +88,9 @@ class OnnxPredictor:
         options.intra_op_num_threads = threads or 0
         options.inter_op_num_threads = 1  # one chain of layers: nothing to run side by side
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.add_session_config_entry(
+            "session.intra_op.allow_spinning", "1" if spinning else "0"
+        )
         options.graph_optimization_level = {
             "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
             "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
