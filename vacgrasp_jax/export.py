@@ -2,13 +2,14 @@
 
 `export_onnx(predictor, path)` writes the eval-mode network (BatchNorm on its running statistics,
 dropout off): input `patches` (B, 3, 24, 24) float32 with a dynamic batch B, output `q_hat` (B,)
-float32 in (0, 1), the same q̂ as `Predictor.predict` to ~1e-6 (`check_onnx` measures it).
+float32 in (0, 1), the same q̂ as `Predictor.predict` to ~1e-7 (`check_onnx` measures it).
 `vacgrasp_jax.onnx_predictor.OnnxPredictor` runs the file with ONNX Runtime on NumPy patches.
 
 The graph is written layer by layer from the NNX modules (`onnx.helper`, opset 17) rather than
-traced by jax2onnx: every jax2onnx release that supports jax 0.10 pins orbax-checkpoint below
-0.11.37 (this package reads its checkpoints with 0.12) and brings ~28 packages (Equinox, dm-pix,
-huggingface-hub, netron, orbax-export, …) into the environment, where this needs `onnx` alone.
+traced by jax2onnx: installing jax2onnx 0.13 to 0.17.1 (0.17.1 converts this network under jax
+0.10) takes orbax-checkpoint back below 0.11.37 (this package reads its checkpoints with 0.12)
+and brings ~28 packages (Equinox, dm-pix, huggingface-hub, netron, orbax-export, …), where this
+needs `onnx` alone.
 The price is that this module mirrors `models.GACNN`'s forward pass: it refuses modules it does not
 know, and the tests hold it to `Predictor.predict` at 1e-5 on non-trivial BatchNorm statistics.
 Layers stay NCHW, ONNX's native layout, so the graph has no transposes.
@@ -37,7 +38,7 @@ from vacgrasp_jax.onnx_predictor import (
     OnnxPredictor,
 )
 
-OPSET = 17  # ONNX Runtime ≥ 1.11 runs it; nothing here needs a newer operator set
+OPSET = 17  # ONNX 1.12 (2022): runtimes years old load it; nothing here needs a newer one
 EXTRA_HINT = "pip install 'vacgrasp_jax[onnx]' (in a checkout: pip install -e '.[onnx]')"
 
 
