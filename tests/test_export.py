@@ -262,7 +262,7 @@ def test_cli_export_without_the_extra(missing, tmp_path, capsys, monkeypatch):
 @pytest.mark.parametrize("preset", sorted(set(PRESETS) - {"tiny"}))
 @pytest.mark.parametrize("cnn", [False, True], ids=["gacnn", "cnn"])
 def test_every_preset_matches_jax(onnx_extra, preset, cnn, tmp_path):
-    """compact, paper and any preset added later (~1 min for paper on 2 CPU cores)."""
+    """compact, paper and any preset added later (~30 s for paper on 2 loaded CPU cores)."""
     predictor = make_predictor(preset, cnn=cnn)
     path = export_onnx(predictor, tmp_path / "net.onnx")
     q = OnnxPredictor(path).predict(PATCHES[:4])
