@@ -124,6 +124,17 @@ def test_all_channels_and_strided_shortcut(onnx_extra, tmp_path):
     np.testing.assert_allclose(q, np.asarray(predictor.predict(PATCHES)), atol=TOL, rtol=0)
 
 
+def test_folded_model_exports_the_same_predictions(exported, tmp_path):
+    """A model with BatchNorm folded into its convolutions (`fold_batchnorm`) exports without BN."""
+    from vacgrasp_jax.models import fold_batchnorm
+
+    predictor, _, _ = exported
+    folded = fold_batchnorm(predictor.model)
+    path = export_onnx(folded, tmp_path / "folded.onnx")
+    q = OnnxPredictor(path, threads=1).predict(PATCHES)
+    np.testing.assert_allclose(q, np.asarray(predictor.predict(PATCHES)), atol=TOL, rtol=0)
+
+
 def test_predictor_runs_without_jax(exported, tmp_path):
     """onnx_predictor.py alone, with JAX unimportable, gives the same q̂ (the robot-side use)."""
     _, path, jax_q = exported

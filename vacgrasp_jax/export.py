@@ -29,7 +29,15 @@ from flax import nnx
 
 from vacgrasp_jax.checkpoint import Predictor
 from vacgrasp_jax.dataset import atomic_write_bytes
-from vacgrasp_jax.models import CBAM, GACNN, PATCH_SIZE, BasicBlock, ChannelGate, SpatialGate
+from vacgrasp_jax.models import (
+    CBAM,
+    GACNN,
+    PATCH_SIZE,
+    BasicBlock,
+    ChannelGate,
+    SpatialGate,
+    _Folded,
+)
 from vacgrasp_jax.onnx_predictor import (
     FORMAT_VERSION,
     INPUT_NAME,
@@ -46,7 +54,7 @@ EXTRA_HINT = "pip install 'vacgrasp_jax[onnx]' (in a checkout: pip install -e '.
 # refused until someone checks this exporter against it (and the tests against every preset).
 MIRRORED_FIELDS = frozenset(
     "name widths blocks strides cbam channels input_scale dtype reduction spatial_kernel dropout "
-    "negative_slope bn_momentum zero_init_residual".split()
+    "negative_slope bn_momentum zero_init_residual fold_bn".split()
 )
 
 
@@ -127,8 +135,11 @@ class _Graph:
         )
         return y, out
 
-    def batch_norm(self, bn: nnx.BatchNorm, x: str) -> str:
-        """Eval-mode BatchNorm: (x − mean) / √(var + ε) · scale + bias on the running statistics."""
+    def batch_norm(self, bn: nnx.BatchNorm | _Folded, x: str) -> str:
+        """Eval-mode BatchNorm: (x − mean) / √(var + ε) · scale + bias on the running statistics
+        (nothing where it is folded into the convolution before it, `models.fold_batchnorm`)."""
+        if isinstance(bn, _Folded):
+            return x
         if bn.scale is None or bn.bias is None:
             raise ExportError("cannot export a BatchNorm without scale and bias")
         channels = _array(bn.mean).shape[0]
@@ -187,7 +198,8 @@ def _block(graph: _Graph, block: BasicBlock, x: str, size: int, slope: float) ->
 
 def _known_modules(model: GACNN) -> None:
     """Refuse any module this exporter does not mirror (a model changed after this was written)."""
-    known = (GACNN, BasicBlock, CBAM, ChannelGate, SpatialGate, nnx.Conv, nnx.BatchNorm, nnx.Linear)
+    known = (GACNN, BasicBlock, CBAM, ChannelGate, SpatialGate, nnx.Conv, nnx.BatchNorm, _Folded)
+    known = (*known, nnx.Linear)
     known = (*known, nnx.Dropout, nnx.List)
     for path, node in nnx.iter_graph(model):
         if isinstance(node, nnx.Module) and not isinstance(node, known):
