@@ -1,4 +1,5 @@
-"""The `vacgrasp` command line: thin wrappers over the library (quality, objects, show-grasp, demo).
+"""The `vacgrasp` command line: thin wrappers over the library (quality, objects, show-grasp, demo,
+synthesize, train, models, evaluate, scene make / show).
 
 Every failure ends as one line `vacgrasp: error: …` on stderr: exit code 2 for bad input (arguments,
 mesh files, object names, output folders), 1 for failures while computing, 130 on Ctrl-C.
@@ -617,6 +618,86 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _level(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = None
+    if value is None or not 1 <= value <= 9:
+        raise argparse.ArgumentTypeError(f"expected a level 1–9 (Table I), got {text!r}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def _objects_folder(text: str | None) -> Path | None:
+    if text is None:
+        return None
+    folder = Path(text)
+    if not folder.is_dir():
+        raise CliError(f"--objects {text}: folder not found")
+    return folder
+
+
+def _cmd_scene_make(args: argparse.Namespace) -> int:
+    from vacgrasp_jax.physics import PhysicsError
+    from vacgrasp_jax.scenes import SceneConfig, SceneError, make_scene, save_scene
+
+    folder = _objects_folder(args.objects)
+    out = _writable_file(Path(args.out), "--out")
+    lo, hi = (_finite(x, "--scale") for x in args.scale)
+    try:
+        config = SceneConfig(n_objects=args.count, scale=(lo, hi), pieces=args.pieces)
+    except SceneError as error:
+        raise CliError(str(error)) from None
+    start = time.perf_counter()
+    try:
+        scene = make_scene(
+            args.level, args.seed, objects=None if folder is None else args.objects,
+            config=config, progress=None if args.quiet else _progress,
+        )  # fmt: skip
+    except SceneError as error:
+        raise CliError(str(error)) from None
+    except PhysicsError as error:
+        raise CliError(str(error), EXIT_RUNTIME) from None
+    save_scene(scene, out)
+    last = scene.log[-1]
+    dropped = sum(len(entry["dropped"]) for entry in scene.log[-1:])
+    print(
+        f"{out}: Level {scene.level} ({scene.complexity}, {scene.distribution}), seed "
+        f"{scene.seed}: {len(scene.objects)} objects at rest after {last['sim_time']:.2f} s "
+        f"simulated ({last['steps']} steps, attempt {last['attempt']})"
+        + (f", {dropped} left the table" if dropped else "")
+        + f"; {time.perf_counter() - start:.1f} s"
+    )
+    return 0
+
+
+def _cmd_scene_show(args: argparse.Namespace) -> int:
+    from vacgrasp_jax.scenes import SceneError, load_scene, scene_library
+
+    out = _writable_file(Path(args.out), "--out")
+    folder = _objects_folder(args.objects)
+    try:
+        scene = load_scene(args.scene)
+        library = scene_library(scene, None if folder is None else args.objects)
+    except SceneError as error:
+        raise CliError(str(error)) from None
+    from vacgrasp_jax.viz import plot_scene
+
+    plot_scene(scene, library, path=out)
+    print(out)
+    return 0
+
+
 def _add_pose(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "mesh",
@@ -756,6 +837,43 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--which", choices=("best", "latest"), default="best", help="checkpoint")
     ev.add_argument("--seed", type=int, default=0, help="seed of the map's camera noise")
     ev.set_defaults(run=_cmd_evaluate)
+
+    scene = add_command("scene", help="clutter scenes of Level 1–9 (make, show)")
+    scene_commands = scene.add_subparsers(dest="scene_command", metavar="ACTION", required=True)
+    make = scene_commands.add_parser(
+        "make", parents=[common], help="make a settled clutter scene (JSON)"
+    )
+    make.add_argument(
+        "--level", type=_level, required=True,
+        help="Table I level 1–9: 3·complexity + distribution + 1",
+    )  # fmt: skip
+    make.add_argument("--seed", type=_seed, default=0, help="scene seed (default 0)")
+    make.add_argument(
+        "--objects", default=None, metavar="FOLDER",
+        help="mesh folder to draw objects from (default: the embedded objects)",
+    )  # fmt: skip
+    make.add_argument("--count", type=_positive_int, default=10, help="objects (default 10)")
+    make.add_argument(
+        "--scale", nargs=2, type=float, default=(0.8, 1.2), metavar=("MIN", "MAX"),
+        help="uniform rescaling range (default 0.8 1.2)",
+    )  # fmt: skip
+    make.add_argument(
+        "--pieces", choices=("coacd", "hull"), default="coacd",
+        help="collision shapes: convex decomposition (cached) or one convex hull per object",
+    )  # fmt: skip
+    make.add_argument("--out", default="scene.json", help="scene file (default scene.json)")
+    make.add_argument("--quiet", action="store_true", help="no progress lines")
+    make.set_defaults(run=_cmd_scene_make)
+    show = scene_commands.add_parser(
+        "show", parents=[common], help="picture of a scene from the top and the side (PNG)"
+    )
+    show.add_argument("scene", metavar="SCENE", help="scene file (from `vacgrasp scene make`)")
+    show.add_argument(
+        "--objects", default=None, metavar="FOLDER",
+        help="mesh folder (default: the one recorded in the scene)",
+    )  # fmt: skip
+    show.add_argument("--out", default="scene.png", help="PNG file (default scene.png)")
+    show.set_defaults(run=_cmd_scene_show)
     return parser
 
 

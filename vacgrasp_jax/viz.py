@@ -1,4 +1,5 @@
-"""Figures: one grasp in the gripper frame, like the paper's Fig. 5.
+"""Figures: one grasp in the gripper frame, like the paper's Fig. 5; a clutter scene from the top
+and the side.
 
 Matplotlib is driven through its object API with the Agg canvas, so nothing here needs a display or
 touches pyplot's global state (figures are not kept alive by pyplot either).
@@ -13,6 +14,7 @@ from pathlib import Path
 import jax
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import PolyCollection
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
@@ -22,7 +24,7 @@ from vacgrasp_jax.pad import pad_layout
 from vacgrasp_jax.quality import GraspDetails, grasp_details
 from vacgrasp_jax.types import Gripper, Mesh, Settings
 
-__all__ = ["crop_mesh", "plot_grasp"]
+__all__ = ["crop_mesh", "plot_grasp", "plot_scene"]
 
 REG_V_COLOR = "#2ca02c"  # green: contact triangles inside Reg.V
 OUTER_COLOR = "#ff9f1c"  # orange: contact triangles outside Reg.V
@@ -207,6 +209,107 @@ def plot_grasp(
     )
     heading = _title_lines(details)
     fig.suptitle(heading if title is None else f"{title}\n{heading}", fontsize=9)
+    if path is not None:
+        fig.savefig(path, format="png")
+    return fig
+
+
+def _quaternion_matrix(q) -> np.ndarray:
+    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def plot_scene(scene, library, path: str | Path | None = None, title: str | None = None) -> Figure:
+    """A clutter scene from the top (x–y) and from the side (x–z, looking along +y), in cm.
+
+    Each object is drawn in its own colour, shaded by its faces' slope, with its index in
+    `scene.objects` written at its centre in the top view; the table is the grey square (top) and
+    line (side).
+
+    Args:
+      scene: a `scenes.Scene`.
+      library: name -> `trimesh.Trimesh` of its meshes (`scenes.scene_library(scene)`).
+      path: if given, the figure is also saved there as PNG.
+      title: the heading (default: level, classes, seed and object count).
+    Returns:
+      the matplotlib `Figure` (Agg canvas).
+    """
+    from matplotlib import colormaps
+
+    half = float(scene.config.get("physics", {}).get("table_size", 0.8)) / 2
+    colors = colormaps["tab10"]
+    to_cm = 100.0
+    fig = Figure(figsize=(11.0, 5.6), dpi=100)
+    FigureCanvasAgg(fig)
+    top, side = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    light = np.array([0.3, -0.4, 0.87])
+    light /= np.linalg.norm(light)
+    views = {  # view: (axes, screen axes, depth axis, depth sign toward the viewer)
+        "top": (top, (0, 1), 2, 1.0),
+        "side": (side, (0, 2), 1, -1.0),
+    }
+    polygons = {name: [] for name in views}
+    depths = {name: [] for name in views}
+    shades = {name: [] for name in views}
+    labels = []
+    z_top = 0.0
+    for index, obj in enumerate(scene.objects):
+        mesh = library[obj.name]
+        rotation = _quaternion_matrix(obj.quaternion)
+        vertices = (np.asarray(mesh.vertices, np.float64) * obj.scale) @ rotation.T + obj.position
+        triangles = vertices[np.asarray(mesh.faces)]
+        normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
+        base = np.asarray(colors(index % 10)[:3])
+        brightness = 0.45 + 0.55 * np.clip(normals @ light, 0.0, 1.0)
+        z_top = max(z_top, float(vertices[:, 2].max()))
+        for name, (_, screen, depth_axis, toward) in views.items():
+            facing = normals[:, depth_axis] * toward > 0  # back faces are hidden anyway
+            polygons[name].append(triangles[facing][:, :, list(screen)] * to_cm)
+            depths[name].append(triangles[facing][:, :, depth_axis].max(axis=1) * toward)
+            shades[name].append(brightness[facing, None] * base)
+        labels.append((index, vertices.mean(axis=0)))
+    for name, (ax, _, _, _) in views.items():
+        if polygons[name]:
+            order = np.argsort(np.concatenate(depths[name]), kind="stable")  # far first
+            ax.add_collection(
+                PolyCollection(
+                    np.concatenate(polygons[name])[order],
+                    facecolors=np.concatenate(shades[name])[order],
+                    edgecolors="none",
+                    antialiased=False,
+                )
+            )
+    table = dict(color="0.85", zorder=0)
+    top.fill([-half * to_cm, half * to_cm, half * to_cm, -half * to_cm],
+             [-half * to_cm, -half * to_cm, half * to_cm, half * to_cm], **table)  # fmt: skip
+    side.fill([-half * to_cm, half * to_cm, half * to_cm, -half * to_cm], [-2, -2, 0, 0], **table)
+    for index, center in labels:
+        top.text(center[0] * to_cm, center[1] * to_cm, str(index), ha="center", va="center",
+                 fontsize=8, color="k", zorder=5)  # fmt: skip
+    margin = 2.0
+    top.set_xlim(-half * to_cm - margin, half * to_cm + margin)
+    top.set_ylim(-half * to_cm - margin, half * to_cm + margin)
+    side.set_xlim(-half * to_cm - margin, half * to_cm + margin)
+    side.set_ylim(-2.0, max(z_top * to_cm + margin, 10.0))
+    for ax, ylabel in ((top, "y [cm]"), (side, "z [cm]")):
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [cm]")
+        ax.set_ylabel(ylabel)
+    top.set_title("top", fontsize=9)
+    side.set_title("side (looking along +y)", fontsize=9)
+    heading = title or (
+        f"Level {scene.level} ({scene.complexity}, {scene.distribution}), seed {scene.seed}: "
+        f"{len(scene.objects)} objects"
+    )
+    fig.suptitle(heading, fontsize=10)
+    fig.tight_layout()
     if path is not None:
         fig.savefig(path, format="png")
     return fig
