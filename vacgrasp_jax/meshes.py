@@ -30,6 +30,8 @@ __all__ = [
     "bucket_size",
     "load_folder",
     "load_mesh",
+    "load_trimesh",
+    "mesh_files",
     "mesh_extent",
     "mesh_from_arrays",
     "nsvr",
@@ -130,6 +132,40 @@ def load_mesh(path: str | Path, units: str = "m", budget: bool = True) -> Mesh:
     return mesh
 
 
+def load_trimesh(path: str | Path, units: str = "m") -> trimesh.Trimesh:
+    """Read and validate a mesh file as `load_mesh` does, as a `trimesh.Trimesh` [m].
+
+    The same checks, units and clean-up (degenerate faces dropped, inside-out meshes turned), in
+    float64 and without `load_mesh`'s padding and face clustering (which only the JAX kernels
+    need): for host-side uses such as physics.
+
+    Raises:
+      MeshError: as `load_mesh`.
+    """
+    vertices, faces = _validate(*_read_arrays(Path(path)), units, str(path))
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    mesh.remove_unreferenced_vertices()
+    return mesh
+
+
+def mesh_files(path: str | Path) -> dict[str, Path]:
+    """name -> mesh file of a folder in `load_folder`'s layouts, sorted by name.
+
+    Raises:
+      MeshError: the folder does not exist, holds no mesh files, or two files share a name.
+    """
+    folder = Path(path)
+    if not folder.is_dir():
+        raise MeshError(f"{folder}: folder not found")
+    files = _find_mesh_files(folder)
+    if not files:
+        raise MeshError(
+            f"{folder}: no mesh files (flat <name>.{{obj,stl,ply,...}} or YCB "
+            "<name>/google_16k/nontextured.stl)"
+        )
+    return dict(sorted(files.items()))
+
+
 def load_folder(
     path: str | Path, units: str = "m", on_error: str = "raise", budget: bool = True
 ) -> dict[str, Mesh]:
@@ -158,14 +194,7 @@ def load_folder(
     if on_error not in ("raise", "skip"):
         raise ValueError(f"load_folder: on_error must be 'raise' or 'skip', got {on_error!r}")
     folder = Path(path)
-    if not folder.is_dir():
-        raise MeshError(f"{folder}: folder not found")
-    files = _find_mesh_files(folder)
-    if not files:
-        raise MeshError(
-            f"{folder}: no mesh files (flat <name>.{{obj,stl,ply,...}} or YCB "
-            "<name>/google_16k/nontextured.stl)"
-        )
+    files = mesh_files(folder)
     meshes = {}
     for name, file in sorted(files.items()):
         try:
