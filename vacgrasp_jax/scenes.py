@@ -365,24 +365,32 @@ def object_library(
     """Name -> mesh [m] of the objects scenes are drawn from, sorted by name.
 
     Args:
-      folder: a mesh folder (`meshes.load_folder`'s layouts; files that fail to load are skipped
-        with a warning), or None for the embedded objects (built once per process and shared:
-        do not modify them).
+      folder: a mesh folder (`meshes.load_folder`'s layouts, read by `meshes.load_trimesh`;
+        files that fail to load are skipped with a warning), or None for the embedded objects
+        (built once per process and shared: do not modify them).
       units: the folder's unit.
     Raises:
       SceneError: the folder is missing or holds no usable mesh.
     """
     if folder is None:
         return dict(_embedded_library())
-    from vacgrasp_jax.meshes import MeshWarning, load_folder, to_trimesh
+    from vacgrasp_jax.meshes import MeshWarning, load_trimesh, mesh_files
 
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", MeshWarning)  # open meshes: inertia falls back to hulls
-            meshes = load_folder(folder, units=units, on_error="skip", budget=False)
+        files = mesh_files(folder)
     except MeshError as error:
         raise SceneError(str(error)) from None
-    return {name: to_trimesh(mesh) for name, mesh in sorted(meshes.items())}
+    library = {}
+    for name, file in files.items():
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", MeshWarning)  # open meshes: hull inertia
+                library[name] = load_trimesh(file, units=units)
+        except MeshError as error:
+            warnings.warn(f"skipped {file}: {error}", MeshWarning, stacklevel=2)
+    if not library:
+        raise SceneError(f"{folder}: none of its {len(files)} mesh files could be loaded")
+    return library
 
 
 @functools.lru_cache(maxsize=1)
@@ -466,6 +474,12 @@ class _Footprint:
             self._tree = cKDTree(self.cells)
         return self._tree
 
+    @functools.cached_property
+    def circle(self) -> tuple[np.ndarray, float]:
+        """A circle (centre, radius [m]) around every cell centre."""
+        centre = 0.5 * (self.cells.min(axis=0) + self.cells.max(axis=0))
+        return centre, float(np.linalg.norm(self.cells - centre, axis=1).max())
+
 
 def _gap(a: _Footprint, b: _Footprint, cell: float) -> float:
     """Footprint gap [m]: the nearest cell centres less a cell. Outlines are matched against the
@@ -473,6 +487,19 @@ def _gap(a: _Footprint, b: _Footprint, cell: float) -> float:
     d_ab = float(b.tree.query(a.outline, k=1)[0].min())
     d_ba = float(a.tree.query(b.outline, k=1)[0].min())
     return min(d_ab, d_ba) - cell
+
+
+def _closer_than(a: _Footprint, b: _Footprint, gap: float, cell: float) -> bool:
+    """Whether `_gap(a, b) < gap`, skipping the search where the bounding circles are far apart."""
+    (ca, ra), (cb, rb) = a.circle, b.circle
+    if float(np.linalg.norm(ca - cb)) - ra - rb - cell >= gap:
+        return False
+    bound = gap + cell
+    for one, other in ((a, b), (b, a)):
+        distance = other.tree.query(one.outline, k=1, distance_upper_bound=bound)[0]
+        if float(distance.min()) - cell < gap:
+            return True
+    return False
 
 
 def _rotation(quaternion) -> np.ndarray:
@@ -601,14 +628,8 @@ def _place_isolated(items: Sequence[_Item], rng: np.random.Generator, config: Sc
             edge = _turn(outline, yaw, xy)
             if not _inside_table(edge, config):
                 continue
-            # Cheap test first: the outline against every placed footprint.
-            if (
-                placed
-                and min(float(p.tree.query(edge, k=1)[0].min()) for p in placed) - cell < need
-            ):
-                continue
             candidate = _Footprint.of(_turn(fine, yaw, xy), cell)
-            if placed and min(_gap(candidate, p, cell) for p in placed) < need:
+            if any(_closer_than(candidate, p, need, cell) for p in placed):
                 continue
             poses[i] = (np.array([xy[0], xy[1], _rest_height(item)]), _yaw_quaternion(yaw))
             placed.append(candidate)
