@@ -28,3 +28,13 @@ def ycb_fixture_dir() -> Path:
             f"YCB fixture meshes not found at {path} (set VACGRASP_MESHES to the meshes folder)"
         )
     return path
+
+
+@pytest.fixture(scope="session")
+def ycb_bench_dir() -> Path:
+    path = shared_meshes_dir() / "ycb-bench"
+    if not path.is_dir():
+        pytest.skip(
+            f"YCB bench meshes not found at {path} (set VACGRASP_MESHES to the meshes folder)"
+        )
+    return path
