@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -294,6 +295,12 @@ def test_removal_resettles_the_rest(pile, small_objects, cache):
         remove_object(pile, len(pile.objects), small_objects, cache_dir=cache)
 
 
+def test_a_table_too_small_is_refused_after_every_attempt(small_objects, cache):
+    tiny = SceneConfig(n_objects=4, max_attempts=2, physics=PhysicsConfig(table_size=0.2))
+    with pytest.raises(SceneError, match=r"2 attempts \(last: cannot place 4 objects"):
+        make_scene(1, seed=0, objects=small_objects, config=tiny, cache_dir=cache)
+
+
 def test_scene_config_is_checked():
     with pytest.raises(SceneError, match="scale"):
         SceneConfig(scale=(1.2, 0.8))
@@ -336,6 +343,7 @@ def test_cli_scene_make_and_show(capsys, tmp_path):
         (["scene", "make", "--level", "3", "--seed", "-2"], "integer >= 0"),
         (["scene", "make", "--level", "3", "--objects", "no/such/folder"], "folder not found"),
         (["scene", "make", "--level", "3", "--scale", "1.2", "0.8"], "scale"),
+        (["scene", "make", "--level", "3", "--table-size", "0"], "--table-size"),
         (["scene", "show", "no/such/scene.json"], "file not found"),
     ],
 )
@@ -361,8 +369,11 @@ def test_cli_scene_show_refuses_a_non_scene(capsys, tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("level", [7, 8, 9])
 def test_ycb_bench_complex_scenes(ycb_bench_dir, tmp_path_factory, level):
-    """Ten YCB bench objects of the Complex class (11 in the folder: no replacement needed)."""
-    cache = tmp_path_factory.getbasetemp() / "ycb-shapes"
+    """Ten YCB bench objects of the Complex class (11 in the folder: no replacement needed).
+
+    Decomposing them takes minutes; `VACGRASP_SHAPES_DIR` names a cache to reuse.
+    """
+    cache = os.environ.get("VACGRASP_SHAPES_DIR") or tmp_path_factory.getbasetemp() / "ycb-shapes"
     library = object_library(ycb_bench_dir)
     scene = make_scene(level, seed=0, objects=library, config=SceneConfig(), cache_dir=cache)
     assert len({o.name for o in scene.objects}) == len(scene.objects)  # drawn without replacement

@@ -648,14 +648,20 @@ def _objects_folder(text: str | None) -> Path | None:
 
 
 def _cmd_scene_make(args: argparse.Namespace) -> int:
-    from vacgrasp_jax.physics import PhysicsError
+    from vacgrasp_jax.physics import PhysicsConfig, PhysicsError
     from vacgrasp_jax.scenes import SceneConfig, SceneError, make_scene, save_scene
 
     folder = _objects_folder(args.objects)
     out = _writable_file(Path(args.out), "--out")
     lo, hi = (_finite(x, "--scale") for x in args.scale)
+    table = _finite(args.table_size, "--table-size")
+    if not table > 0:
+        raise CliError(f"--table-size must be > 0, got {table}")
     try:
-        config = SceneConfig(n_objects=args.count, scale=(lo, hi), pieces=args.pieces)
+        config = SceneConfig(
+            n_objects=args.count, scale=(lo, hi), pieces=args.pieces,
+            physics=PhysicsConfig(table_size=table),
+        )  # fmt: skip
     except SceneError as error:
         raise CliError(str(error)) from None
     start = time.perf_counter()
@@ -856,6 +862,10 @@ def build_parser() -> argparse.ArgumentParser:
     make.add_argument(
         "--scale", nargs=2, type=float, default=(0.8, 1.2), metavar=("MIN", "MAX"),
         help="uniform rescaling range (default 0.8 1.2)",
+    )  # fmt: skip
+    make.add_argument(
+        "--table-size", type=float, default=0.8, metavar="M",
+        help="side of the square table, the workspace [m] (default 0.8)",
     )  # fmt: skip
     make.add_argument(
         "--pieces", choices=("coacd", "hull"), default="coacd",

@@ -100,6 +100,10 @@ class SceneError(ValueError):
     """A scene that cannot be made or read; the message says why (one line)."""
 
 
+class _NoRoom(SceneError):
+    """A layout that does not fit on the table (the next attempt draws other objects)."""
+
+
 # -------------------------------------------------------------------------------------------------
 # Levels (Table I).
 
@@ -622,7 +626,7 @@ def _place_isolated(items: Sequence[_Item], rng: np.random.Generator, config: Sc
         item = items[i]
         fine, outline = item.plan(cell)
         reach = half - 0.5 * float(np.abs(fine).max(initial=0.0))
-        for _ in range(400):
+        for _ in range(1000):
             yaw = float(rng.uniform(-math.pi, math.pi))
             xy = rng.uniform(-reach, reach, size=2)
             edge = _turn(outline, yaw, xy)
@@ -635,7 +639,7 @@ def _place_isolated(items: Sequence[_Item], rng: np.random.Generator, config: Sc
             placed.append(candidate)
             break
         else:
-            raise SceneError(
+            raise _NoRoom(
                 f"cannot place {len(items)} objects {config.isolated_gap * 100:g} cm apart on a "
                 f"{config.physics.table_size:g} m table (fewer or smaller objects, or a larger table)"
             )
@@ -686,7 +690,7 @@ def _place_multiple(items: Sequence[_Item], rng: np.random.Generator, config: Sc
             if min(gaps) >= 0.5 * cell and _inside_table(candidate.cells, config):
                 break
         else:
-            raise SceneError(
+            raise _NoRoom(
                 f"cannot pack {len(items)} objects on a {config.physics.table_size:g} m table "
                 "(fewer or smaller objects, or a larger table)"
             )
@@ -797,7 +801,12 @@ def make_scene(
             settled, settle_log = drop_pile(bodies, rng, config.physics)
         else:
             place = _place_isolated if distribution == "isolated" else _place_multiple
-            poses = place(items, rng, config)
+            try:
+                poses = place(items, rng, config)
+            except _NoRoom as error:  # these objects at these scales: draw again
+                log.append({"event": "make", "attempt": attempt + 1, "problem": str(error)})
+                say(f"attempt {attempt + 1} rejected: {error}")
+                continue
             bodies = [Body(it.shape, it.scale, p, q) for it, (p, q) in zip(items, poses)]
             settled, settle_log = settle(bodies, config.physics)
         kept = [(it, b) for it, b in zip(items, settled) if b is not None]
