@@ -37,10 +37,23 @@ from vacgrasp_jax.models import (
 from vacgrasp_jax.objects import OBJECT_NAMES, default_objects, make_object
 from vacgrasp_jax.pad import PadLayout, pad_layout
 from vacgrasp_jax.patches import PATCH_SIZE, empty_patch, patch_from_points, patches_from_points
+from vacgrasp_jax.physics import PhysicsConfig, PhysicsError
 from vacgrasp_jax.projection import project_pad
 from vacgrasp_jax.qp import QPSolution, solve_weights
 from vacgrasp_jax.quality import GraspDetails, grasp_details, grasp_quality
 from vacgrasp_jax.reference import grasp_quality_reference, solve_weights_reference
+from vacgrasp_jax.scenes import (
+    Scene,
+    SceneConfig,
+    SceneError,
+    level_of,
+    level_parts,
+    load_scene,
+    make_level,
+    make_scene,
+    remove_object,
+    save_scene,
+)
 from vacgrasp_jax.synthesis import synthesize
 from vacgrasp_jax.train import TrainConfig, train
 from vacgrasp_jax.types import GraspResult, Gripper, Mesh, PadContact, Settings
@@ -66,9 +79,14 @@ __all__ = [
     "Observation",
     "PadContact",
     "PadLayout",
+    "PhysicsConfig",
+    "PhysicsError",
     "Predictor",
     "QPSolution",
     "RenderSettings",
+    "Scene",
+    "SceneConfig",
+    "SceneError",
     "Settings",
     "SynthesisConfig",
     "TrainConfig",
@@ -85,12 +103,17 @@ __all__ = [
     "grasp_matrix",
     "grasp_quality",
     "grasp_quality_reference",
+    "level_of",
+    "level_parts",
     "load_config",
     "load_folder",
     "load_mesh",
     "load_model",
+    "load_scene",
     "look_at",
     "make_object",
+    "make_level",
+    "make_scene",
     "mesh_from_arrays",
     "model_config",
     "nsvr",
@@ -102,7 +125,9 @@ __all__ = [
     "patches_from_points",
     "pose_mesh",
     "project_pad",
+    "remove_object",
     "render_depth",
+    "save_scene",
     "scene_triangles",
     "solve_weights",
     "solve_weights_reference",
