@@ -747,6 +747,38 @@ def _shape(
     return shapes[name]
 
 
+def _settle_layout(
+    items: Sequence[_Item], distribution: str, rng: np.random.Generator, config: SceneConfig
+) -> tuple[list[tuple[_Item, Body]], dict]:
+    """Lay items out, settle them, check the gap rule: (the items at rest with their bodies, the
+    log entry; its "problem" is None when the layout is kept). Raises _NoRoom."""
+    if distribution == "stacked":
+        bodies = [Body(it.shape, it.scale, np.zeros(3), _random_quaternion(rng)) for it in items]
+        settled, settle_log = drop_pile(bodies, rng, config.physics)
+    else:
+        place = _place_isolated if distribution == "isolated" else _place_multiple
+        poses = place(items, rng, config)
+        bodies = [Body(it.shape, it.scale, p, q) for it, (p, q) in zip(items, poses)]
+        settled, settle_log = settle(bodies, config.physics)
+    kept = [(it, b) for it, b in zip(items, settled) if b is not None]
+    entry = {"event": "make", **settle_log.to_dict()}
+    problem = None
+    if distribution != "stacked":
+        cell = config.footprint_cell
+        gaps = _gap_matrix(
+            [_footprint(it.points, it.scale, b.position, b.quaternion, cell) for it, b in kept],
+            cell,
+        )
+        problem = _layout_problem(gaps, distribution, config)
+        finite = gaps[np.isfinite(gaps)]
+        entry["min_gap"] = float(finite.min()) if finite.size else None
+        entry["max_nearest_gap"] = float(np.max(np.min(gaps, axis=1))) if len(gaps) > 1 else None
+    if problem is None and not settle_log.settled:
+        problem = "did not come to rest within the step cap"
+    entry["problem"] = problem
+    return kept, entry
+
+
 def make_scene(
     level: int,
     seed: int = 0,
@@ -769,7 +801,7 @@ def make_scene(
       the settled scene; its log has one entry per attempt.
     Raises:
       SceneError: a bad level or seed, no objects of the level's class, or no layout that keeps
-        the gap rules in `max_attempts` attempts.
+        the gap rules (or fits on the table) in `max_attempts` attempts.
     """
     complexity, distribution = level_parts(level)
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
@@ -779,38 +811,28 @@ def make_scene(
     shapes: dict[str, CollisionShape] = {}
     points: dict[str, np.ndarray] = {}
     log: list[dict] = []
-    for attempt in range(config.max_attempts):
-        rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(level), attempt]))
+    for attempt in range(1, config.max_attempts + 1):
+        rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(level), attempt - 1]))
         names = _pick(library, complexity, config.n_objects, rng)
         scales = rng.uniform(*config.scale, size=len(names))
         items = []
-        for k, name in enumerate(names):
+        for name, scale in zip(names, scales):
             if name not in shapes:
                 say(f"collision shape {len(shapes) + 1}: {name}")
             shape = _shape(name, library[name], config, cache_dir, shapes)
             if name not in points:
                 points[name] = _surface_points(library[name], config.footprint_cell)
-            items.append(_Item(name, library[name], shape, float(scales[k]), points[name]))
-        say(
-            f"level {level} ({complexity}, {distribution}), seed {seed}, attempt {attempt + 1}: settling"
-        )
-        if distribution == "stacked":
-            bodies = [
-                Body(it.shape, it.scale, np.zeros(3), _random_quaternion(rng)) for it in items
-            ]
-            settled, settle_log = drop_pile(bodies, rng, config.physics)
-        else:
-            place = _place_isolated if distribution == "isolated" else _place_multiple
-            try:
-                poses = place(items, rng, config)
-            except _NoRoom as error:  # these objects at these scales: draw again
-                log.append({"event": "make", "attempt": attempt + 1, "problem": str(error)})
-                say(f"attempt {attempt + 1} rejected: {error}")
-                continue
-            bodies = [Body(it.shape, it.scale, p, q) for it, (p, q) in zip(items, poses)]
-            settled, settle_log = settle(bodies, config.physics)
-        kept = [(it, b) for it, b in zip(items, settled) if b is not None]
-        scene_objects = tuple(
+            items.append(_Item(name, library[name], shape, float(scale), points[name]))
+        say(f"level {level} ({complexity}, {distribution}), seed {seed}, attempt {attempt}")
+        try:
+            kept, entry = _settle_layout(items, distribution, rng, config)
+        except _NoRoom as error:  # these objects at these scales: draw again
+            kept, entry = [], {"event": "make", "problem": str(error)}
+        log.append({"event": "make", "attempt": attempt, **entry})
+        if entry["problem"] is not None:
+            say(f"attempt {attempt} rejected: {entry['problem']}")
+            continue
+        objects_at_rest = tuple(
             SceneObject(
                 name=it.name,
                 mesh_hash=it.shape.mesh_hash,
@@ -821,35 +843,15 @@ def make_scene(
             )
             for it, b in kept
         )
-        entry = {"event": "make", "attempt": attempt + 1, **settle_log.to_dict()}
-        problem = None
-        if distribution != "stacked":
-            prints = [
-                _footprint(it.points, it.scale, b.position, b.quaternion, config.footprint_cell)
-                for it, b in kept
-            ]
-            gaps = _gap_matrix(prints, config.footprint_cell)
-            problem = _layout_problem(gaps, distribution, config)
-            finite = gaps[np.isfinite(gaps)]
-            entry["min_gap"] = float(finite.min()) if finite.size else None
-            entry["max_nearest_gap"] = (
-                float(np.max(np.min(gaps, axis=1))) if len(gaps) > 1 else None
-            )
-        if problem is None and not settle_log.settled:
-            problem = "did not come to rest within the step cap"
-        entry["problem"] = problem
-        log.append(entry)
-        if problem is None:
-            return Scene(
-                level=int(level),
-                seed=int(seed),
-                source=source,
-                objects=scene_objects,
-                log=tuple(log),
-                config=_config_dict(config),
-                versions=_versions(),
-            )
-        say(f"attempt {attempt + 1} rejected: {problem}")
+        return Scene(
+            level=int(level),
+            seed=int(seed),
+            source=source,
+            objects=objects_at_rest,
+            log=tuple(log),
+            config=_config_dict(config),
+            versions=_versions(),
+        )
     raise SceneError(
         f"level {level} seed {seed}: no layout kept the {distribution} rules in "
         f"{config.max_attempts} attempts (last: {log[-1]['problem']})"
