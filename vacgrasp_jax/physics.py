@@ -427,7 +427,7 @@ def _model_xml(
     wall_geoms = ""
     if walls is not None:
         # A square bin of inner half-width `walls`, 1 m tall, to keep a pile together while it is
-        # dropped (as VGN's "pile" scenes do); `settle` turns its collisions off afterwards.
+        # dropped (as VGN's "pile" scenes do); `drop_pile` turns its collisions off afterwards.
         t, h = 0.01, 0.5
         for k, (x, y, sx, sy) in enumerate(
             [(walls + t, 0, t, walls + 2 * t), (-walls - t, 0, t, walls + 2 * t),
