@@ -349,3 +349,19 @@ def test_load_model_by_name_errors(tmp_path, monkeypatch):
     monkeypatch.setattr("vacgrasp_jax.checkpoint.WEIGHTS_DIR", tmp_path / "none")
     with pytest.raises(CheckpointError, match="not shipped"):
         load_model("cnn")
+
+
+@pytest.mark.parametrize("name", ["gacnn", "cnn"])
+def test_shipped_weights_load_by_name_and_reproduce_their_run(name):
+    """The weights in the package: the CPU preset's networks, trained on the YCB bench dataset,
+    reproduce their run's q̂ on the check patches (recorded when they were bundled)."""
+    from vacgrasp_jax.checkpoint import bundled_models, check_patches
+
+    meta = bundled_models()[name]
+    predictor = load_model(name)
+    assert predictor.model_config.name == ("cpu" if name == "gacnn" else "cpu-cnn")
+    assert predictor.model_config.cbam == (name == "gacnn")
+    np.testing.assert_allclose(
+        predictor.predict_numpy(check_patches()), meta["check_predictions"], rtol=0, atol=1e-5
+    )
+    assert len(meta["dataset"]["manifest_sha256"]) == 64 and meta["held_out"]["r2"] > 0.5
