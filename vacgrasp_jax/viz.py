@@ -251,7 +251,7 @@ def plot_learning_curves(runs: dict[str, str | Path], path: str | Path, *, title
         ax.set_xlabel("training patches seen")
         ax.set_ylabel(name)
         ax.grid(alpha=0.3)
-        ax.legend()
+    ax_r2.legend(fontsize=8, loc="lower right")
     ax_mse.set_yscale("log")
     if title:
         figure.suptitle(title)
