@@ -1,4 +1,5 @@
-"""Frames, safe vector maths and the ray–triangle kernel used by deformation tracking."""
+"""Frames, safe vector maths, the ray–triangle kernel used by deformation tracking, and chunked
+batching (`map_chunks`) shared by the stages."""
 
 from __future__ import annotations
 
@@ -85,3 +86,20 @@ def vertical_ray_heights(
     hit = inside & (z >= z_min) & (z <= z_max)
     height = jnp.min(jnp.where(hit, z, NO_HIT), axis=1)
     return height, jnp.any(hit, axis=1)
+
+
+def map_chunks(fn, grasps, size: int):
+    """`fn` over chunks of `size` grasps, one chunk after another (`lax.map`), then concatenated.
+
+    `grasps` is a pytree of arrays with a leading batch axis; the last chunk is padded by
+    repeating the last grasp, and the padding is cut from the result.
+    """
+    n = jax.tree.leaves(grasps)[0].shape[0]
+    size = min(size, n)
+    total = -(-n // size) * size
+    grasps = jax.tree.map(
+        lambda x: jnp.pad(x, [(0, total - n)] + [(0, 0)] * (x.ndim - 1), mode="edge"), grasps
+    )
+    chunks = jax.tree.map(lambda x: x.reshape(-1, size, *x.shape[1:]), grasps)
+    results = jax.lax.map(fn, chunks)
+    return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:])[:n], results)

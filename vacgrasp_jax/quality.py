@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from vacgrasp_jax.geometry import map_chunks
 from vacgrasp_jax.projection import project_pad, project_pads
 from vacgrasp_jax.qp import QPSolution, elastic_value, quality_from_value, solve_weights
 from vacgrasp_jax.types import GraspResult, Gripper, Mesh, PadContact, Settings
@@ -81,23 +82,6 @@ def with_fallback(kernel, mesh, grasps, settings, overflow=lambda r: r.overflow)
         again = kernel(mesh, *(x[picked] for x in grasps), settings.fallback(), False)
         result = jax.tree.map(lambda x, y: x.at[redo].set(y[: len(redo)]), result, again)
     return result
-
-
-def map_chunks(fn, grasps, size: int):
-    """`fn` over chunks of `size` grasps, one chunk after another (`lax.map`), then concatenated.
-
-    `grasps` is a pytree of arrays with a leading batch axis; the last chunk is padded by
-    repeating the last grasp, and the padding is cut from the result.
-    """
-    n = jax.tree.leaves(grasps)[0].shape[0]
-    size = min(size, n)
-    total = -(-n // size) * size
-    grasps = jax.tree.map(
-        lambda x: jnp.pad(x, [(0, total - n)] + [(0, 0)] * (x.ndim - 1), mode="edge"), grasps
-    )
-    chunks = jax.tree.map(lambda x: x.reshape(-1, size, *x.shape[1:]), grasps)
-    results = jax.lax.map(fn, chunks)
-    return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:])[:n], results)
 
 
 def batch_quality(
