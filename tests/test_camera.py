@@ -355,3 +355,47 @@ def test_scene_triangles_applies_poses_and_checks_shapes():
         scene_triangles([box], jnp.eye(4))
     with pytest.raises(ValueError, match="no meshes"):
         scene_triangles([], jnp.zeros((0, 4, 4)))
+
+
+def test_noise_level_is_traced_one_program_for_every_sigma():
+    """σ_C is the one traced leaf of `Camera`: a jitted `observe`, the renderer and the
+    back-projection compile once for every noise level, and the noisy depth is the clean one plus
+    σ times the key's standard normal draw, as before the noise was traced."""
+    from vacgrasp_jax import camera as camera_module
+
+    triangles, valid = _scene([_box([-1.0, -1.0, 0.0], [1.0, 1.0, 0.03])])
+    pose = look_at([0.05, -0.1, 0.6], [0.0, 0.0, 0.0])
+    key = jax.random.key(5)
+    clean, _ = render_depth(triangles, valid, pose)
+    draw = np.asarray(jax.random.normal(key, clean.shape, jnp.float32))
+    clean = np.asarray(clean)
+    programs = {
+        name: getattr(camera_module, name)._cache_size()
+        for name in ("_render_depth_jit", "_depth_to_points_jit", "add_depth_noise")
+    }
+
+    @jax.jit
+    def view(camera, key):
+        return observe(triangles, valid, pose, key, camera)
+
+    for sigma in (0.002, 0.004, 0.008):
+        camera = CAMERA.replace(noise=sigma)
+        obs = view(camera, key)
+        # Within a few float32 ulps (XLA fuses the multiply-add, and the whole view under jit).
+        expected = np.where(clean > 0, clean + sigma * draw.astype(np.float64), 0.0)
+        np.testing.assert_allclose(np.asarray(obs.depth), expected, rtol=0, atol=1e-6)
+        assert np.all((np.asarray(obs.depth) > 0) == (clean > 0))
+        # The composition of the jitted stages, not traced as a whole, agrees.
+        eager = observe(triangles, valid, pose, key, camera)
+        np.testing.assert_allclose(np.asarray(eager.depth), expected, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(eager.points), np.asarray(obs.points), atol=1e-6)
+    assert view._cache_size() == 1
+    for name, before in programs.items():
+        assert getattr(camera_module, name)._cache_size() <= before + 1, name
+    # Cameras batched over their noise level (a (3,) leaf) under `vmap`.
+    cameras = CAMERA.replace(noise=jnp.array([0.0, 0.002, 0.004]))
+    batch = jax.vmap(lambda c: add_depth_noise(jnp.asarray(clean), key, c.noise))(cameras)
+    np.testing.assert_array_equal(np.asarray(batch[0]), clean)
+    np.testing.assert_allclose(np.asarray(batch[1]), clean + 0.002 * draw * (clean > 0), atol=1e-6)
+    with pytest.raises(ValueError, match="invalid noise"):
+        CAMERA.replace(noise=jnp.float32(-0.001))

@@ -39,7 +39,6 @@ tiles × (faces per tile): binning 16-face clusters to 16×16 screen tiles was 5
 
 from __future__ import annotations
 
-import functools
 import math
 import numbers
 from collections.abc import Sequence
@@ -93,6 +92,9 @@ class Camera:
       cx, cy: principal point [pixels], in image coordinates (pixel centres are integers).
       near, far: clip range of the depth [m]; hits outside it read as 0.
       noise: σ_C [m], standard deviation of the Gaussian depth noise of `observe` (paper IV-H).
+        The one pytree leaf: traced under `jax.jit` (every other field is static metadata that
+        sets shapes or constants), so cameras that differ only in their noise level share one
+        compiled program; a float, or a () array (e.g. a tracer, or a batch under `vmap`).
     """
 
     width: int = struct.field(pytree_node=False, default=640)
@@ -103,7 +105,7 @@ class Camera:
     cy: float = struct.field(pytree_node=False, default=239.5)
     near: float = struct.field(pytree_node=False, default=0.1)
     far: float = struct.field(pytree_node=False, default=4.0)
-    noise: float = struct.field(pytree_node=False, default=0.002)
+    noise: float | jax.Array = 0.002
 
     def __post_init__(self):
         checks = {
@@ -115,11 +117,31 @@ class Camera:
             "cy": True,
             "near": self.near > 0,
             "far": self.far > self.near,
-            "noise": self.noise >= 0,
         }
         for name, ok in checks.items():
             if not (ok and math.isfinite(getattr(self, name))):
                 raise ValueError(f"Camera: invalid {name}={getattr(self, name)!r}")
+        noise = _concrete_scalar(self.noise)
+        if noise is not None and not (math.isfinite(noise) and noise >= 0):
+            raise ValueError(f"Camera: invalid noise={self.noise!r}")
+
+
+def _concrete_scalar(value) -> float | None:
+    """`value` as a float when it is a known number; None for what JAX puts in a pytree leaf
+    while transforming it (tracers, batched arrays, placeholders), which is checked where it was
+    made. Anything else (a string, a vector) raises."""
+    if isinstance(value, jax.core.Tracer) or value is None or type(value) is object:
+        return None
+    if isinstance(value, bool) or isinstance(value, str):
+        raise ValueError(f"Camera: invalid noise={value!r}")
+    if isinstance(value, numbers.Real):
+        return float(value)
+    shape = getattr(value, "shape", None)
+    if shape == ():
+        return float(value)
+    if shape is not None:
+        return None  # a batch of noise levels (`vmap` over cameras)
+    raise ValueError(f"Camera: invalid noise={value!r}")
 
 
 @struct.dataclass
@@ -336,7 +358,7 @@ def render_depth(
       triangles: (n_faces, 3, 3) scene faces in WCS [m] (`Mesh.triangles`, `scene_triangles`).
       valid: (n_faces,) bool, faces to draw.
       pose: (4, 4) camera-to-world transform (OpenCV axes, see `look_at`).
-      camera: intrinsics and clip range (static).
+      camera: intrinsics and clip range (static metadata; its noise is not used here).
       settings: rasteriser budget (static).
       origin: (2,) int (row0, col0) of the window's top-left pixel in the sensor image (traced).
       size: (h, w) of the window [pixels] (static); None renders the whole sensor image.
@@ -410,7 +432,7 @@ def _render_depth(triangles, valid, pose, origin, camera, settings, size):
     return depth, total > settings.max_blocks
 
 
-_render_depth_jit = jax.jit(_render_depth, static_argnums=(4, 5, 6))
+_render_depth_jit = jax.jit(_render_depth, static_argnums=(5, 6))
 
 
 @jax.jit
@@ -449,7 +471,7 @@ def depth_to_points(
     )
 
 
-@functools.partial(jax.jit, static_argnums=(3,))
+@jax.jit
 def _depth_to_points_jit(depth, pose, origin, camera):
     h, w = depth.shape
     # p_W = t + z R ((u − c_x)/f_x, (v − c_y)/f_y, 1), written per coordinate: as a (h·w, 3) × (3, 3)
@@ -484,6 +506,7 @@ def observe(
 
     Arguments as for `render_depth`; `key` is the PRNG key of the noise. A composition of the
     jitted stages (so it shares their compiles); it traces as a whole under an outer `jax.jit`.
+    The noise level is traced: every σ runs the same compiled programs.
     """
     depth, overflow = render_depth(triangles, valid, pose, camera, settings, origin, size)
     depth = add_depth_noise(depth, key, camera.noise)
