@@ -399,3 +399,5 @@ def test_noise_level_is_traced_one_program_for_every_sigma():
     np.testing.assert_allclose(np.asarray(batch[1]), clean + 0.002 * draw * (clean > 0), atol=1e-6)
     with pytest.raises(ValueError, match="invalid noise"):
         CAMERA.replace(noise=jnp.float32(-0.001))
+    # Lowering puts placeholders in the leaf; they pass the check.
+    assert "tensor<f32>" in jax.jit(lambda c: c.noise * 2).lower(CAMERA).as_text()

@@ -45,6 +45,7 @@ from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from vacgrasp_jax.types import Mesh
@@ -128,20 +129,17 @@ class Camera:
 
 def _concrete_scalar(value) -> float | None:
     """`value` as a float when it is a known number; None for what JAX puts in a pytree leaf
-    while transforming it (tracers, batched arrays, placeholders), which is checked where it was
-    made. Anything else (a string, a vector) raises."""
-    if isinstance(value, jax.core.Tracer) or value is None or type(value) is object:
-        return None
-    if isinstance(value, bool) or isinstance(value, str):
+    while transforming it (tracers, placeholders, a batch of levels under `vmap`), which is
+    checked where it was made. Strings and booleans raise."""
+    if isinstance(value, bool | str):
         raise ValueError(f"Camera: invalid noise={value!r}")
     if isinstance(value, numbers.Real):
         return float(value)
-    shape = getattr(value, "shape", None)
-    if shape == ():
+    if isinstance(value, jax.core.Tracer):
+        return None
+    if isinstance(value, np.ndarray | np.generic | jax.Array) and np.ndim(value) == 0:
         return float(value)
-    if shape is not None:
-        return None  # a batch of noise levels (`vmap` over cameras)
-    raise ValueError(f"Camera: invalid noise={value!r}")
+    return None
 
 
 @struct.dataclass
