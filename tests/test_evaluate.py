@@ -243,3 +243,48 @@ def test_test_grasps_cap_and_map_object_errors(dataset_dir):
         quality_map({}, dataset, "sphere")
     with pytest.raises(ValueError, match="has no 'test' units"):
         quality_map({}, dataset, "cube")  # a training object
+
+
+def test_noise_levels_share_one_synthesis_program(report, dataset_dir):
+    """Re-observing units at a noise level no run has used compiles nothing: σ_C is traced, so
+    the dataset's own observe program (compiled by the fixture's synthesis) serves every σ."""
+    from vacgrasp_jax import synthesis
+
+    dataset = open_dataset(dataset_dir, split="test")
+    grasps = load_test_grasps(dataset, max_grasps=8)
+    before = synthesis._observe_unit._cache_size()
+    redone = resynthesize(dataset, grasps, 0.008)
+    assert synthesis._observe_unit._cache_size() == before
+    check = redone["check"]
+    assert check["grasps_match"] and not check["patches_equal_stored"]
+    assert 0.0 < check["mean_patch_change"] < 0.01
+
+
+def test_traced_noise_reproduces_the_constant_noise_program(dataset_dir):
+    """The observe program with σ_C traced gives, bit for bit, what it gave when σ_C was a
+    compile-time constant (compiled here with the camera static), so datasets keep their bytes."""
+    import functools
+    import math
+
+    import jax
+
+    from vacgrasp_jax import synthesis
+
+    config = config_from_dict(DATA)
+    meshes, _ = synthesis.load_objects(config)
+    synth = synthesis.Synthesizer(config, meshes)
+    unit = synthesis.plan_units(list(meshes), config)[0]
+    n = math.ceil(synthesis._OVERSAMPLE * config.grasps.unit_size)
+    draw = synthesis._sample_unit(unit.seed, synth.surface(unit.object_id), config, n)
+    args = [synth.meshes[unit.object_id], synth.table] + [
+        draw[k] for k in ("object_pose", "eye", "look", "center", "approach", "roll")
+    ]
+    args.append(synthesis._key_data(unit.seed))
+    static = jax.jit(
+        synthesis._observe_unit.__wrapped__,
+        static_argnames=("camera", "render", "size", "gripper"),
+    )
+    kwargs = dict(camera=synth.camera, render=synth.render, size=synth.size, gripper=config.gripper)
+    traced = functools.partial(synthesis._observe_unit, **kwargs)
+    for got, want in zip(traced(*args), static(*args, **kwargs)):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))

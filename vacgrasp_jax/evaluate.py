@@ -30,10 +30,10 @@
    grid of contact points over its top (the first hit of a vertical ray from above, exact on the
    mesh), a fixed top-down approach (SE(2), as the paper's Figs. 9–10). The simulator's q (the
    synthesis label program, `grasp_quality` on the posed mesh) against each network's q̂ from
-   patches of one top-down depth image of the scene, cut by the synthesis observe program (its
-   camera model and patch code, σ = 2 mm by default). Errors are over the foreground cells (rays
-   that hit the object), unsmoothed (`mae`) and after the paper's 5 × 5 Gaussian smoothing of both
-   maps (`mae_smoothed`).
+   patches of one top-down depth image of the scene, cut by `observation.observe_grasps` (the
+   synthesis camera model, window and patch code, σ = 2 mm by default). Errors are over the
+   foreground cells (rays that hit the object), unsmoothed (`mae`) and after the paper's 5 × 5
+   Gaussian smoothing of both maps (`mae_smoothed`).
 4. Latency: median wall time of a jitted forward pass at each batch size after compilation, on
    device-resident inputs (host transfer excluded), per grasp and as patches per second.
 """
@@ -47,7 +47,6 @@ import math
 import re
 import sys
 import time
-import types
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -61,18 +60,20 @@ from jax.sharding import SingleDeviceSharding
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from vacgrasp_jax.camera import look_at, scene_triangles
 from vacgrasp_jax.checkpoint import Predictor, load_model
 from vacgrasp_jax.config import SynthesisConfig, config_from_dict
 from vacgrasp_jax.dataset import Dataset, open_dataset
-from vacgrasp_jax.geometry import vertical_ray_heights
+from vacgrasp_jax.geometry import frame_from_approach, vertical_ray_heights
 from vacgrasp_jax.meshes import pose_mesh
 from vacgrasp_jax.models import class_activation_map, count_params
+from vacgrasp_jax.observation import observe_grasps
 from vacgrasp_jax.patches import PATCH_SIZE, cell_centers
 from vacgrasp_jax.synthesis import (
-    _OVERSAMPLE,
     Synthesizer,
     Unit,
     UnitPlan,
+    label_grasps,
     load_objects,
     plan_units,
 )
@@ -244,15 +245,6 @@ def _cached_plan(path: str, config_json: str, stored: tuple[str, ...]):
     return config, meshes, plan_units(names, config)
 
 
-def _no_labels(mesh, pose, centers, approaches, rolls):
-    """Stands in for `Synthesizer._label` when only patches are wanted (q is the stored one)."""
-    n = centers.shape[0]
-    nan = np.full(n, np.nan, np.float32)
-    return types.SimpleNamespace(
-        q=nan, feasible=np.zeros(n, bool), pressure=nan, overflow=np.zeros(n, bool)
-    )
-
-
 def resynthesize(
     dataset: Dataset,
     grasps: Mapping[str, np.ndarray],
@@ -265,8 +257,10 @@ def resynthesize(
     The work units holding `grasps` (from `load_test_grasps`) are recomputed by
     `synthesis.Synthesizer.run` from the dataset's resolved config with only
     `camera.noise_sigma` replaced: same scenes, cameras and grasps, noise of the unit's key scaled
-    to the new σ. Without `relabel` the quality labels are not recomputed (`q` is the stored one;
-    the labels do not depend on the camera), which skips the QP's compile and work.
+    to the new σ, through the very program that made the dataset (the noise level is traced, so
+    no noise level compiles anew). Without `relabel` the quality labels are not recomputed (`q`
+    is the stored one; the labels do not depend on the camera), which skips the QP's compile and
+    work (`Synthesizer.run(label=False)`).
 
     Returns:
       patch: (n, 3, 24, 24) the new patches, in the order of `grasps`;
@@ -283,9 +277,6 @@ def resynthesize(
         config, camera=dataclasses.replace(config.camera, noise_sigma=float(noise_sigma))
     )
     synth = Synthesizer(config, meshes)
-    if not relabel:
-        # Patches only: `run` is the synthesis code path, the label program is skipped.
-        synth._label = _no_labels
     unit_ids = np.unique(grasps["unit"])
     by_object: dict[int, list[Unit]] = {}
     for unit_id in unit_ids:
@@ -300,7 +291,7 @@ def resynthesize(
     overflow = 0
     for object_id in sorted(by_object):
         units = by_object[object_id]
-        for unit, (records, stats) in zip(units, synth.run(units)):
+        for unit, (records, stats) in zip(units, synth.run(units, label=relabel)):
             computed[unit.unit_id] = records
             overflow += int(stats["render_overflow"] > 0)
     n = len(grasps["q"])
@@ -458,9 +449,11 @@ def quality_map(
     The object (default: the first test object) is posed as in its first test unit; contact
     points are the highest surface points under a `grid` × `grid` square lattice over its xy
     footprint; the approach is straight down, roll 0. q is the synthesis label program's on the
-    posed object; q̂ comes from patches of one noisy top-down depth image of the object on the
-    table, cut by the synthesis observe program (the dataset's camera at the middle of
-    `camera.distance` above the object's centre, σ = `noise_sigma`, noise key from `seed`).
+    posed object (`synthesis.label_grasps`); q̂ comes from patches of one noisy top-down depth
+    image of the object on the dataset's table, cut by `observation.observe_grasps` with the
+    dataset's camera, patch window and render budget (the function every synthesis unit observes
+    through; the camera at the middle of `camera.distance` above the object's centre,
+    σ = `noise_sigma`, noise key from `seed`).
 
     Returns: object, pose (4, 4), x, y (grid,) cell centres relative to the object centre [m],
     foreground (grid, grid) bool, q (grid, grid) (nan off the object), q_hat {name: (grid, grid)},
@@ -508,41 +501,31 @@ def quality_map(
         raise ValueError(f"map object {name!r}: no grid ray hits the object")
     approach = np.array([0.0, 0.0, -1.0], np.float32)
 
-    # Simulator: the dataset's own label program (`Synthesizer`'s, one unit of grasps per call),
+    # Simulator: the dataset's own label program (`synthesis.label_grasps`, one unit per call),
     # so the map's q is computed exactly as the labels were, and a process that synthesised
     # the dataset already holds its compiled executable.
     q_sim, quality_overflow = _simulate(config, meshes, object_id, pose, centers, approach)
 
-    # One top-down image of the scene through the synthesis observe program (its camera model,
-    # windowing and patch code; at a σ of `noise_levels` its executable is already compiled),
-    # the contact points in chunks of one unit's candidate count.
-    map_config = dataclasses.replace(
-        config, camera=dataclasses.replace(config.camera, noise_sigma=float(noise_sigma))
-    )
-    synth = Synthesizer(map_config, dict(meshes))
+    # One top-down image of the scene (the dataset's camera, table, window and render budget)
+    # through the public observation path that synthesis units go through too.
+    synth = Synthesizer(config, dict(meshes))
+    camera = synth.camera.replace(noise=float(noise_sigma))
     distance = float(np.mean(config.camera.distance))
     target = np.array([middle[0], middle[1], (low[2] + high[2]) / 2], np.float32)
     eye = target + np.array([0.0, 0.0, distance], np.float32)
-    put = functools.partial(jax.device_put, device=SingleDeviceSharding(jax.local_devices()[0]))
-    chunk = math.ceil(_OVERSAMPLE * config.grasps.unit_size)
-    padded = _padded(centers, chunk)
-    approaches = np.broadcast_to(approach, (chunk, 3)).copy()
-    fixed = [put(synth.meshes[object_id]), put(synth.table), put(pose), put(eye), put(target)]
-    key = put(np.random.SeedSequence(seed).generate_state(2, np.uint32))
-    patches, visible, overflow = [], [], False
-    for i in range(0, len(padded), chunk):
-        patch, seen, _, dropped = synth._observe(
-            *fixed,
-            put(padded[i : i + chunk]),
-            put(approaches),
-            put(np.zeros(chunk, np.float32)),
-            key,
-        )
-        patches.append(np.asarray(patch))
-        visible.append(np.asarray(seen))
-        overflow |= bool(dropped)
-    patches = np.concatenate(patches)[:m]
-    visible = np.concatenate(visible)[:m]
+    triangles, valid = scene_triangles(
+        [synth.meshes[object_id], synth.table], np.stack([pose, np.eye(4, dtype=np.float32)])
+    )
+    padded = _padded(centers, _MAP_CHUNK)  # few shapes: one compile for maps of similar size
+    frames = np.broadcast_to(np.asarray(frame_from_approach(approach)), (len(padded), 3, 3))
+    key = jax.random.wrap_key_data(np.random.SeedSequence(seed).generate_state(2, np.uint32))
+    seen = observe_grasps(
+        triangles, valid, look_at(eye, target), key, padded, frames, camera, synth.render,
+        config.gripper, synth.size,
+    )  # fmt: skip
+    patches = np.asarray(seen.patches)[:m]
+    visible = np.asarray(seen.visible)[:m]
+    overflow = bool(seen.overflow)
 
     def as_map(values: np.ndarray) -> np.ndarray:
         full = np.full(n, np.nan, np.float32)
@@ -594,8 +577,9 @@ def _simulate(
     approach: np.ndarray,
 ) -> tuple[np.ndarray, int]:
     """q of grasps (centers (m, 3), one approach, roll 0) on the posed object, and the number of
-    grasps whose culling overflowed; through the synthesis label program in unit-sized chunks."""
-    synth = Synthesizer(config, dict(meshes))
+    grasps whose culling overflowed; through the synthesis label program in unit-sized chunks
+    (placed as synthesis places its inputs, so a process that synthesised the dataset already
+    holds the compiled program)."""
     put = functools.partial(jax.device_put, device=SingleDeviceSharding(jax.local_devices()[0]))
     size = config.grasps.unit_size
     m = len(centers)
@@ -603,12 +587,13 @@ def _simulate(
     m_pad = len(centers)
     approaches = np.broadcast_to(np.asarray(approach, np.float32), centers.shape)
     rolls = np.zeros(size, np.float32)
-    mesh, pose = put(synth.meshes[object_id]), put(np.asarray(pose, np.float32))
+    mesh, pose = put(meshes[list(meshes)[object_id]]), put(np.asarray(pose, np.float32))
     q, overflow = [], []
     for i in range(0, m_pad, size):
-        result = synth._label(
-            mesh, pose, put(centers[i : i + size]), put(approaches[i : i + size]), put(rolls)
-        )
+        result = label_grasps(
+            mesh, pose, put(centers[i : i + size]), put(approaches[i : i + size]), put(rolls),
+            gripper=config.gripper, settings=config.settings,
+        )  # fmt: skip
         q.append(np.asarray(result.q, np.float32))
         overflow.append(np.asarray(result.overflow))
     return np.concatenate(q)[:m], int(np.concatenate(overflow)[:m].sum())

@@ -23,9 +23,11 @@ One unit (S-1.01 … S-1.06 and the simulation, per grasp):
      on faces turned away from it are not drawn; one whose contact point the camera does not see
      (its pixel's depth is not c's: occluded, or a crack) is replaced by the next: `_OVERSAMPLE`
      candidates per grasp are drawn, and the first visible ones are kept, in order.
-  4. Label: `grasp_quality` on the posed object; patch: `patches_from_points` on the points of the
+  4. Label: `grasp_quality` on the posed object (`label_grasps`); patch: the unit's one view
+     through `observation.observe_grasps`, which bins (`patches_from_points`) the points of the
      image window around c's pixel that can hold the pad's footprint (the whole cloud gives the
-     same patch; the window only saves work).
+     same patch; the window only saves work). The noise level is traced: re-observing units at
+     another σ_C (`evaluate.resynthesize`) runs the same compiled program.
 
 Units are computed `len(jax.local_devices())` at a time, one per device, or on Ray
 workers (`backend="ray"`, `pip install vacgrasp_jax[ray]`); the host writes finished units with
@@ -50,6 +52,7 @@ import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from collections.abc import Set as AbstractSet
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import jax
@@ -58,14 +61,7 @@ import numpy as np
 from jax.sharding import SingleDeviceSharding
 
 from vacgrasp_jax.budget import with_budget
-from vacgrasp_jax.camera import (
-    Camera,
-    RenderSettings,
-    add_depth_noise,
-    depth_to_points,
-    look_at,
-    render_depth,
-)
+from vacgrasp_jax.camera import Camera, RenderSettings, look_at
 from vacgrasp_jax.config import SynthesisConfig, config_to_dict
 from vacgrasp_jax.dataset import (
     MANIFEST_NAME,
@@ -84,10 +80,10 @@ from vacgrasp_jax.meshes import (
     to_trimesh,
 )
 from vacgrasp_jax.objects import OBJECT_NAMES, default_objects
-from vacgrasp_jax.patches import patches_from_points
-from vacgrasp_jax.quality import batch_quality, map_chunks
+from vacgrasp_jax.observation import footprint_window, observe_grasps
+from vacgrasp_jax.quality import batch_quality
 from vacgrasp_jax.sampling import cone_directions
-from vacgrasp_jax.types import Mesh
+from vacgrasp_jax.types import Gripper, Mesh, Settings
 
 __all__ = [
     "DiskSpaceError",
@@ -96,6 +92,7 @@ __all__ = [
     "Unit",
     "UnitPlan",
     "check_disk_space",
+    "label_grasps",
     "load_objects",
     "plan_size",
     "plan_units",
@@ -106,8 +103,6 @@ __all__ = [
 
 # Candidates drawn per grasp of a unit; the first visible ones are kept.
 _OVERSAMPLE = 1.25
-# A contact point is visible when the camera's first hit along its ray lies within this of it [m].
-_VISIBLE_TOL = 2.5e-3
 # Contact points lie within this of their object's centre [m] (sets the patch window).
 _REACH = 0.15
 # Faces seen at more than this incidence angle give no contact points (depth sensors return
@@ -398,10 +393,8 @@ def _window(config: SynthesisConfig) -> tuple[int, int]:
     """Size of the image window around a contact point's pixel that holds the pad's footprint
     (±r_G, corners included) for contact points at least `camera.distance[0] − _REACH` from the
     camera (objects up to `_REACH` from their centre)."""
-    camera = _camera(config)
     near = max(config.camera.distance[0] - _REACH, 0.05)
-    reach = config.gripper.pad_radius * math.sqrt(2)
-    return tuple(2 * (math.ceil(f * reach / near) + 1) + 1 for f in (camera.fy, camera.fx))
+    return footprint_window(_camera(config), config.gripper, near)
 
 
 def _table() -> Mesh:
@@ -522,50 +515,37 @@ def _key_data(seed: int) -> np.ndarray:
     return np.random.SeedSequence(seed).generate_state(2, np.uint32)
 
 
-@functools.partial(jax.jit, static_argnames=("camera", "render", "size", "gripper"))
+@functools.partial(jax.jit, static_argnames=("render", "size", "gripper"))
 def _observe_unit(
-    mesh, table, pose, eye, look, centers, approaches, rolls, key, *, camera, render, size, gripper
+    mesh, table, pose, eye, look, centers, approaches, rolls, key, camera, *, render, size, gripper
 ):
-    """One unit: render its camera's image once, then each candidate's patch and visibility."""
-    h, w = size
-    key = jax.random.wrap_key_data(key)
+    """One unit: its scene and camera, then `observation.observe_grasps` (one render, each
+    candidate's patch and visibility). The camera's noise is traced: one program for every σ_C."""
     obj = pose_mesh(mesh, pose)
     triangles = jnp.concatenate([obj.triangles, table.triangles])
     valid = jnp.concatenate([obj.valid, table.valid])
     camera_pose = look_at(eye, look)
-    depth, overflow = render_depth(triangles, valid, camera_pose, camera, render)
-    noisy = add_depth_noise(depth, key, camera.noise)
-    # Zero margins so that every window lies inside the padded image.
-    padded = jnp.pad(noisy, ((h // 2, h // 2), (w // 2, w // 2)))
-    clean = jnp.pad(depth, ((h // 2, h // 2), (w // 2, w // 2)))
-    rotation, origin = camera_pose[:3, :3], camera_pose[:3, 3]
-
-    def one(args):
-        c, d, roll = args
-        local = rotation.T @ (c - origin)
-        z = jnp.maximum(local[2], 1e-6)
-        col = jnp.round(camera.cx + camera.fx * local[0] / z).astype(jnp.int32)
-        row = jnp.round(camera.cy + camera.fy * local[1] / z).astype(jnp.int32)
-        inside = (row >= 0) & (row < camera.height) & (col >= 0) & (col < camera.width)
-        row, col = jnp.clip(row, 0, camera.height - 1), jnp.clip(col, 0, camera.width - 1)
-        seen = clean[row + h // 2, col + w // 2]
-        visible = inside & (local[2] > 0) & (jnp.abs(seen - local[2]) <= _VISIBLE_TOL)
-        window = jax.lax.dynamic_slice(padded, (row, col), (h, w))
-        corner = jnp.stack([row - h // 2, col - w // 2])
-        points, mask = depth_to_points(window, camera_pose, camera, corner)
-        return points, mask, frame_from_approach(d, roll), visible
-
-    def chunk(grasps):
-        points, mask, frames, visible = jax.vmap(one)(grasps)
-        return patches_from_points(points, mask, grasps[0], frames, gripper), visible
-
-    patches, visible = map_chunks(chunk, (centers, approaches, rolls), 16)
-    return patches, visible, camera_pose, overflow
+    frames = jax.vmap(frame_from_approach)(approaches, rolls)
+    key = jax.random.wrap_key_data(key)
+    seen = observe_grasps(
+        triangles, valid, camera_pose, key, centers, frames, camera, render, gripper, size, 16
+    )
+    return seen.patches, seen.visible, camera_pose, seen.overflow
 
 
 @functools.partial(jax.jit, static_argnames=("gripper", "settings"))
-def _label_unit(mesh, pose, centers, approaches, rolls, *, gripper, settings):
-    """One unit: the quality of each chosen grasp on the posed object."""
+def label_grasps(
+    mesh: Mesh,
+    pose: jax.Array,
+    centers: jax.Array,
+    approaches: jax.Array,
+    rolls: jax.Array,
+    *,
+    gripper: Gripper,
+    settings: Settings,
+):
+    """The synthesis label program: `GraspResult` of grasps ((n, 3) centres and approaches,
+    (n,) rolls, WCS) on `mesh` posed by the (4, 4) `pose`, as the dataset's labels were made."""
     return batch_quality(pose_mesh(mesh, pose), centers, approaches, rolls, gripper, settings)
 
 
@@ -578,6 +558,14 @@ class Synthesizer:
     program with the same shapes, on one device, whatever the device count: its bytes do not
     depend on it. (A unit axis sharded with `NamedSharding` ran, but XLA partitions such a program
     differently from the one-device one, and patches differed in the last bits.)
+
+    Attributes (the experiment's scene, for callers that observe it themselves, e.g. with
+    `observation.observe_grasps`):
+      meshes: the objects, by object id.
+      camera: the units' `Camera` (intrinsics of `config.camera`, noise σ_C).
+      size: (h, w) the patch window about a contact point's pixel (`observation.footprint_window`).
+      render: the rasteriser budget of a whole image.
+      table: the table plane z = 0 (a 2 m square; its faces masked out without `scene.table`).
     """
 
     def __init__(self, config: SynthesisConfig, meshes: dict[str, Mesh]):
@@ -598,7 +586,7 @@ class Synthesizer:
             gripper=config.gripper,
         )  # fmt: skip
         self._label = functools.partial(
-            _label_unit, gripper=config.gripper, settings=config.settings
+            label_grasps, gripper=config.gripper, settings=config.settings
         )
 
     # Host side.
@@ -608,8 +596,14 @@ class Synthesizer:
             self._surfaces[object_id] = _surface(self.meshes[object_id])
         return self._surfaces[object_id]
 
-    def run(self, units: Sequence[Unit]) -> list[tuple[dict[str, np.ndarray], dict[str, int]]]:
-        """Records and stats of `units` (all of one object), one unit per local device at a time."""
+    def run(
+        self, units: Sequence[Unit], *, label: bool = True
+    ) -> list[tuple[dict[str, np.ndarray], dict[str, int]]]:
+        """Records and stats of `units` (all of one object), one unit per local device at a time.
+
+        Without `label` the quality program is not run: the records' q and pressure are NaN and
+        feasible is False (patches and grasps only, e.g. to re-observe stored grasps).
+        """
         units = list(units)
         if not units:
             return []
@@ -618,10 +612,12 @@ class Synthesizer:
         n_dev = len(self.devices)
         out = []
         for start in range(0, len(units), n_dev):
-            out.extend(self._run_group(units[start : start + n_dev]))
+            out.extend(self._run_group(units[start : start + n_dev], label))
         return out
 
-    def _run_group(self, units: list[Unit]) -> list[tuple[dict[str, np.ndarray], dict[str, int]]]:
+    def _run_group(
+        self, units: list[Unit], label: bool = True
+    ) -> list[tuple[dict[str, np.ndarray], dict[str, int]]]:
         """Units of one object, unit i on local device i: each unit is one program on one device,
         the same program whatever the device count, so its bytes are too."""
         object_id = units[0].object_id
@@ -645,7 +641,7 @@ class Synthesizer:
             pick = _first_visible(np.asarray(visible), size)
             chosen.append(pick)
             grasp = [put(draw[k][pick]) for k in ("center", "approach", "roll")]
-            labels.append(self._label(mesh, pose, *grasp))
+            labels.append(self._label(mesh, pose, *grasp) if label else _no_labels(size))
         out = []
         for unit, draw, pick, (_, _, _, observed), result in zip(
             units, draws, chosen, placed, labels
@@ -661,6 +657,14 @@ class Synthesizer:
             }
             out.append((records, stats))
         return out
+
+
+def _no_labels(n: int) -> SimpleNamespace:
+    """The label fields of `n` grasps that were not labelled (`Synthesizer.run(label=False)`)."""
+    nan = np.full(n, np.nan, np.float32)
+    return SimpleNamespace(
+        q=nan, feasible=np.zeros(n, bool), pressure=nan, overflow=np.zeros(n, bool)
+    )
 
 
 def _records(
