@@ -243,3 +243,20 @@ def test_schema_extension(tmp_path: Path):
         ConfigError, match=r"override 'train.epochs=0': train.epochs: invalid epochs=0"
     ):
         load_config(path, ["train.epochs=0"], schema=TrainExperiment)
+
+
+def test_flat_configs_share_one_from_dict():
+    """`ModelConfig.from_dict` and `TrainConfig.from_dict` are `dataclass_from_dict`: a saved
+    config comes back equal, unknown keys give the same one-line error for both."""
+    from vacgrasp_jax.config import dataclass_from_dict
+    from vacgrasp_jax.models import ModelConfig, model_config
+    from vacgrasp_jax.train import TrainConfig
+
+    for cls, value in ((ModelConfig, model_config("tiny")), (TrainConfig, TrainConfig(steps=7))):
+        saved = json.loads(json.dumps(value.to_dict()))
+        assert cls.from_dict(saved) == value == dataclass_from_dict(cls, saved)
+        message = rf"^{cls.__name__}: unknown fields \['bogus', 'widht'\]$"
+        with pytest.raises(ValueError, match=message):
+            cls.from_dict({**saved, "widht": 1, "bogus": 2})
+    with pytest.raises(ValueError, match="ModelConfig: invalid dropout"):
+        ModelConfig.from_dict({"dropout": 1.5})

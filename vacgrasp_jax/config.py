@@ -68,6 +68,7 @@ __all__ = [
     "SynthesisConfig",
     "config_from_dict",
     "config_to_dict",
+    "dataclass_from_dict",
     "load_config",
     "parse_override",
 ]
@@ -611,6 +612,19 @@ def load_config(
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a table at the top level")
     return config_from_dict(data, schema, overrides, source=str(path))
+
+
+def dataclass_from_dict(cls: type[T], data: Mapping[str, Any]) -> T:
+    """`cls(**data)` for a flat config dataclass read back from JSON (`ModelConfig`,
+    `TrainConfig`), refusing keys that are not fields of `cls`.
+
+    Raises:
+      ValueError: "<cls>: unknown fields [...]" (sorted), or what `cls` raises for bad values.
+    """
+    unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown fields {sorted(unknown)}")
+    return cls(**data)
 
 
 def config_to_dict(config: Any) -> dict[str, Any]:

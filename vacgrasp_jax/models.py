@@ -39,6 +39,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from vacgrasp_jax.config import dataclass_from_dict
+
 PATCH_SIZE = 24
 _CHANNEL_INDEX = {"x": 0, "y": 1, "z": 2}
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
@@ -135,11 +137,8 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"ModelConfig: unknown fields {sorted(unknown)}")
-        return cls(**data)
+        """The config saved by `to_dict` (e.g. JSON beside a checkpoint); unknown keys raise."""
+        return dataclass_from_dict(cls, data)
 
     def replace(self, **changes: Any) -> ModelConfig:
         return dataclasses.replace(self, **changes)

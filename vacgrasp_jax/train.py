@@ -46,6 +46,7 @@ from flax import nnx, struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from vacgrasp_jax.checkpoint import CheckpointError, RunCheckpoints, read_configs
+from vacgrasp_jax.config import dataclass_from_dict
 from vacgrasp_jax.models import GACNN, ModelConfig, abstract_model, create_model, model_config
 
 Batch = tuple[Any, Any]  # (patches (B, 3, 24, 24) float32 [m], q (B,) float32)
@@ -150,11 +151,8 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"TrainConfig: unknown fields {sorted(unknown)}")
-        return cls(**data)
+        """The config saved by `to_dict` (e.g. JSON beside a checkpoint); unknown keys raise."""
+        return dataclass_from_dict(cls, data)
 
 
 @struct.dataclass
