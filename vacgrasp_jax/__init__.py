@@ -13,7 +13,13 @@ from vacgrasp_jax.camera import (
     scene_triangles,
 )
 from vacgrasp_jax.checkpoint import CheckpointError, Predictor, load_model
-from vacgrasp_jax.config import ConfigError, SynthesisConfig, config_to_dict, load_config
+from vacgrasp_jax.config import (
+    ConfigError,
+    SynthesisConfig,
+    config_to_dict,
+    dataclass_from_dict,
+    load_config,
+)
 from vacgrasp_jax.dataset import DatasetError, DatasetWriter, open_dataset
 from vacgrasp_jax.meshes import (
     MeshError,
@@ -35,8 +41,15 @@ from vacgrasp_jax.models import (
     model_config,
 )
 from vacgrasp_jax.objects import OBJECT_NAMES, default_objects, make_object
+from vacgrasp_jax.observation import (
+    GraspObservation,
+    footprint_window,
+    observe_grasps,
+    patches_from_depth,
+)
 from vacgrasp_jax.pad import PadLayout, pad_layout
 from vacgrasp_jax.patches import PATCH_SIZE, empty_patch, patch_from_points, patches_from_points
+from vacgrasp_jax.planning import DepthImageError, GraspPlan, plan_grasps, read_depth_image
 from vacgrasp_jax.projection import project_pad
 from vacgrasp_jax.qp import QPSolution, solve_weights
 from vacgrasp_jax.quality import GraspDetails, grasp_details, grasp_quality
@@ -55,8 +68,11 @@ __all__ = [
     "ConfigError",
     "DatasetError",
     "DatasetWriter",
+    "DepthImageError",
     "GraspDetails",
     "GraspMatrix",
+    "GraspObservation",
+    "GraspPlan",
     "GraspResult",
     "Gripper",
     "Mesh",
@@ -76,11 +92,13 @@ __all__ = [
     "class_activation_map",
     "config_to_dict",
     "create_model",
+    "dataclass_from_dict",
     "default_objects",
     "depth_to_points",
     "describe",
     "enable_compilation_cache",
     "empty_patch",
+    "footprint_window",
     "grasp_details",
     "grasp_matrix",
     "grasp_quality",
@@ -96,12 +114,16 @@ __all__ = [
     "nsvr",
     "nsvr_class",
     "observe",
+    "observe_grasps",
     "open_dataset",
     "pad_layout",
     "patch_from_points",
+    "patches_from_depth",
     "patches_from_points",
+    "plan_grasps",
     "pose_mesh",
     "project_pad",
+    "read_depth_image",
     "render_depth",
     "scene_triangles",
     "solve_weights",

@@ -1,4 +1,5 @@
-"""The `vacgrasp` command line: thin wrappers over the library (quality, objects, show-grasp, demo).
+"""The `vacgrasp` command line: thin wrappers over the library (quality, objects, show-grasp, demo,
+synthesize, train, models, evaluate, plan).
 
 Every failure ends as one line `vacgrasp: error: …` on stderr: exit code 2 for bad input (arguments,
 mesh files, object names, output folders), 1 for failures while computing, 130 on Ctrl-C.
@@ -617,6 +618,79 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+# The frame `vacgrasp plan` reports in (planning.plan_grasps without a camera pose).
+PLAN_FRAME = (
+    "camera frame (OpenCV): x right and y down in the image, z along the viewing axis, away "
+    "from the camera; metres"
+)
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    from vacgrasp_jax.checkpoint import CheckpointError, load_model
+    from vacgrasp_jax.planning import DepthImageError, plan_grasps, read_depth_image
+
+    fx, fy, cx, cy = (_finite(v, "--intrinsics") for v in args.intrinsics)
+    if fx <= 0 or fy <= 0:
+        raise CliError(f"--intrinsics: focal lengths must be positive, got fx={fx:g}, fy={fy:g}")
+    if args.max_depth is not None and not (math.isfinite(args.max_depth) and args.max_depth > 0):
+        raise CliError(f"--max-depth must be a positive number of metres, got {args.max_depth}")
+    try:
+        depth = read_depth_image(args.depth)
+    except DepthImageError as error:
+        raise CliError(str(error)) from None
+    mask = None
+    if args.max_depth is not None:
+        mask = (depth > 0) & (depth <= args.max_depth)
+        if not mask.any():
+            raise CliError(f"--max-depth {args.max_depth:g}: no pixel of {args.depth} is that near")
+    out = _writable_dir(Path(args.out), "--out")
+    try:
+        # A run folder today; bundled model names go to `load_model` as they are.
+        predictor = load_model(args.model)
+    except (CheckpointError, ValueError, OSError) as error:
+        raise CliError(f"--model {args.model}: {error}") from None
+    try:
+        plan = plan_grasps(
+            depth, (fx, fy, cx, cy), predictor, n_candidates=args.candidates, mode=args.mode,
+            seed=args.seed, mask=mask,
+        )  # fmt: skip
+    except ValueError as error:
+        raise CliError(str(error)) from None
+    from vacgrasp_jax.camera import Camera
+    from vacgrasp_jax.viz import plot_plan
+
+    grasps = plan.to_records()
+    report = {
+        "frame": "camera",
+        "frame_axes": PLAN_FRAME,
+        "mode": plan.mode,
+        "model": str(args.model),
+        "depth": str(args.depth),
+        "image": {"height": depth.shape[0], "width": depth.shape[1]},
+        "intrinsics": {"fx": fx, "fy": fy, "cx": cx, "cy": cy},
+        "candidates": args.candidates,
+        "seed": args.seed,
+        "max_depth": args.max_depth,
+        "grasps": grasps,
+        "seconds": plan.timings(),
+    }
+    (out / "grasps.json").write_text(json.dumps(report, indent=2) + "\n")
+    camera = Camera(width=depth.shape[1], height=depth.shape[0], fx=fx, fy=fy, cx=cx, cy=cy)
+    plot_plan(depth, plan, camera, path=out / "plan.png", title=Path(args.depth).name)
+    if grasps:
+        best = grasps[0]
+        point = ", ".join(f"{x:.4f}" for x in best["point"])
+        approach = ", ".join(f"{x:.3f}" for x in best["approach"])
+        print(
+            f"{len(grasps)} grasps ({plan.mode.upper()}), best q̂ {best['q_hat']:.3f} at "
+            f"[{point}] m, approach [{approach}] (camera frame); {plan.timings()['total']:.2f} s"
+        )
+    else:
+        print("no grasp candidates")
+    print(f"wrote {out / 'grasps.json'} and {out / 'plan.png'}")
+    return 0
+
+
 def _add_pose(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "mesh",
@@ -756,6 +830,44 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--which", choices=("best", "latest"), default="best", help="checkpoint")
     ev.add_argument("--seed", type=int, default=0, help="seed of the map's camera noise")
     ev.set_defaults(run=_cmd_evaluate)
+
+    plan = add_command(
+        "plan",
+        help="rank vacuum grasps on a depth image with a trained network (depth in, grasps out)",
+    )
+    plan.add_argument(
+        "--depth", required=True, metavar="IMAGE",
+        help="depth image: a 16-bit PNG in millimetres or a .npy in metres (0 = no return)",
+    )  # fmt: skip
+    plan.add_argument(
+        "--intrinsics", nargs=4, type=float, required=True, metavar=("FX", "FY", "CX", "CY"),
+        help="pinhole intrinsics of the depth image [pixels]",
+    )  # fmt: skip
+    plan.add_argument(
+        "--model", default="gacnn", metavar="NAME_OR_RUN_DIR",
+        help="a trained run folder (`vacgrasp train --out`), or a bundled model name (default gacnn)",
+    )  # fmt: skip
+    modes = plan.add_mutually_exclusive_group()
+    modes.add_argument(
+        "--se2", dest="mode", action="store_const", const="se2",
+        help="approach along the camera's viewing axis (top-down; the default)",
+    )  # fmt: skip
+    modes.add_argument(
+        "--se3", dest="mode", action="store_const", const="se3",
+        help="approach against the mean surface normal within the pad's radius",
+    )  # fmt: skip
+    plan.set_defaults(mode="se2")
+    plan.add_argument(
+        "--candidates", type=_positive_int, default=256, metavar="N",
+        help="candidate contact points drawn from the image (256)",
+    )  # fmt: skip
+    plan.add_argument("--seed", type=int, default=0, help="seed of the candidate draw (0)")
+    plan.add_argument(
+        "--max-depth", type=float, default=None, metavar="M",
+        help="draw candidates only where the depth is at most M metres (e.g. above the table)",
+    )  # fmt: skip
+    plan.add_argument("--out", required=True, help="output folder: grasps.json and plan.png")
+    plan.set_defaults(run=_cmd_plan)
     return parser
 
 

@@ -41,7 +41,13 @@ from vacgrasp_jax.geometry import map_chunks
 from vacgrasp_jax.patches import patches_from_points
 from vacgrasp_jax.types import Gripper
 
-__all__ = ["GraspObservation", "footprint_window", "observe_grasps", "patches_from_depth"]
+__all__ = [
+    "GraspObservation",
+    "footprint_window",
+    "observe_grasps",
+    "patches_from_depth",
+    "reach_window",
+]
 
 # A contact point is visible when the camera's first hit along its ray lies within this of it [m].
 VISIBLE_TOL = 2.5e-3
@@ -94,11 +100,21 @@ def footprint_window(
     if not whole_band:
         reach = gripper.pad_radius * math.sqrt(2)
         return tuple(2 * (math.ceil(f * reach / min_depth) + 1) + 1 for f in (camera.fy, camera.fx))
-    rho = math.hypot(gripper.pad_radius * math.sqrt(2), gripper.band_height)
+    return reach_window(
+        camera, math.hypot(gripper.pad_radius * math.sqrt(2), gripper.band_height), min_depth
+    )
+
+
+def reach_window(camera: Camera, reach: float, min_depth: float) -> tuple[int, int]:
+    """(h, w), odd [pixels]: the window about the pixel of a point in view that holds every point
+    within `reach` [m] of it, both at depths of at least `min_depth` [m] (the bound of
+    `footprint_window(whole_band=True)`, with ρ = `reach`)."""
+    if not (min_depth > 0 and math.isfinite(min_depth)):
+        raise ValueError(f"reach_window: min_depth must be positive, got {min_depth!r}")
     sizes = []
     for f, c, n in ((camera.fy, camera.cy, camera.height), (camera.fx, camera.cx, camera.width)):
         t = (max(c, n - 1 - c) + 1.0) / f  # a pixel's centre ± its rounding
-        sizes.append(2 * (math.ceil(f * rho * math.sqrt(1.0 + t * t) / min_depth) + 1) + 1)
+        sizes.append(2 * (math.ceil(f * reach * math.sqrt(1.0 + t * t) / min_depth) + 1) + 1)
     return tuple(sizes)
 
 

@@ -1,4 +1,5 @@
-"""Figures: one grasp in the gripper frame, like the paper's Fig. 5.
+"""Figures: one grasp in the gripper frame, like the paper's Fig. 5; a planned depth image with
+its quality map and best grasps, like Fig. 10.
 
 Matplotlib is driven through its object API with the Agg canvas, so nothing here needs a display or
 touches pyplot's global state (figures are not kept alive by pyplot either).
@@ -14,7 +15,7 @@ import jax
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from matplotlib.patches import Patch
+from matplotlib.patches import Circle, Patch
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
 from vacgrasp_jax.meshes import MeshError, MeshWarning, mesh_from_arrays
@@ -22,7 +23,7 @@ from vacgrasp_jax.pad import pad_layout
 from vacgrasp_jax.quality import GraspDetails, grasp_details
 from vacgrasp_jax.types import Gripper, Mesh, Settings
 
-__all__ = ["crop_mesh", "plot_grasp"]
+__all__ = ["crop_mesh", "plot_grasp", "plot_plan"]
 
 REG_V_COLOR = "#2ca02c"  # green: contact triangles inside Reg.V
 OUTER_COLOR = "#ff9f1c"  # orange: contact triangles outside Reg.V
@@ -207,6 +208,88 @@ def plot_grasp(
     )
     heading = _title_lines(details)
     fig.suptitle(heading if title is None else f"{title}\n{heading}", fontsize=9)
+    if path is not None:
+        fig.savefig(path, format="png")
+    return fig
+
+
+def plot_plan(
+    depth: np.ndarray,
+    plan,
+    camera,
+    *,
+    camera_pose: np.ndarray | None = None,
+    top: int = 5,
+    path: str | Path | None = None,
+    title: str | None = None,
+    gripper: Gripper = Gripper(),
+) -> Figure:
+    """A planned depth image (`planning.plan_grasps`), like the paper's Fig. 10: the depth in grey
+    (near is light, no return black), the predicted quality map over it (jet, q̂ from 0 to 1) and
+    the `top` best grasps: the pad's footprint (radius r_G at the contact's depth), a line from
+    the contact point back along the approach (3 cm), and the rank (1 = best, in white).
+
+    Args:
+      depth: (H, W) the planned image [m].
+      plan: its `GraspPlan`.
+      camera: the image's `Camera` (intrinsics).
+      camera_pose: the camera-to-world pose the plan was made with (a "world" plan); None for a
+        "camera" plan.
+      path: if given, the figure is also saved there as PNG.
+    Returns:
+      the matplotlib `Figure` (Agg canvas).
+    """
+    depth = np.asarray(depth, np.float64)
+    quality_map = np.asarray(plan.quality_map, np.float64)
+    h, w = depth.shape
+    fig = Figure(figsize=(min(12.0, 1.8 + 5.0 * w / h), 5.4), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    shown = np.ma.masked_less_equal(depth, 0.0)
+    grey = ax.imshow(shown, cmap="gray_r", interpolation="nearest")
+    grey.cmap.set_bad("black")
+    heat = ax.imshow(
+        np.ma.masked_invalid(quality_map), cmap="jet", vmin=0.0, vmax=1.0, alpha=0.55,
+        interpolation="nearest",
+    )  # fmt: skip
+    fig.colorbar(heat, ax=ax, fraction=0.046, pad=0.03, label="predicted quality q̂")
+
+    points = np.asarray(plan.points, np.float64)
+    approaches = np.asarray(plan.approaches, np.float64)
+    if plan.frame == "world":
+        if camera_pose is None:
+            raise ValueError("plot_plan: a world-frame plan needs its camera_pose")
+        pose = np.asarray(camera_pose, np.float64)
+        points = (points - pose[:3, 3]) @ pose[:3, :3]
+        approaches = approaches @ pose[:3, :3]
+
+    def pixel(p):
+        z = max(p[2], 1e-6)
+        return camera.fx * p[0] / z + camera.cx, camera.fy * p[1] / z + camera.cy
+
+    n = min(top, plan.n_valid)
+    quality = np.asarray(plan.quality)
+    for rank in reversed(range(n)):  # the best drawn last, on top
+        color = "white" if rank == 0 else "magenta"
+        u, v = pixel(points[rank])
+        radius = camera.fx * gripper.pad_radius / max(points[rank][2], 1e-6)
+        ax.add_patch(Circle((u, v), radius, fill=False, edgecolor=color, linewidth=1.4))
+        u0, v0 = pixel(points[rank] - 0.03 * approaches[rank])
+        ax.plot([u0, u], [v0, v], color=color, linewidth=1.2)
+        ax.plot([u], [v], "o", color=color, markersize=3)
+        ax.annotate(
+            f"{rank + 1}: {quality[rank]:.2f}", (u + radius * 0.75, v - radius * 0.75),
+            color=color, fontsize=8, fontweight="bold",
+        )  # fmt: skip
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+    ax.set_xlabel("column [px]")
+    ax.set_ylabel("row [px]")
+    mode = "SE(3)" if plan.mode == "se3" else "SE(2)"
+    best = f"best q̂ = {quality[0]:.3f}" if n else "no grasp"
+    heading = f"{plan.n_valid} candidates, {mode}, {best}"
+    ax.set_title(heading if title is None else f"{title}\n{heading}", fontsize=9)
+    fig.tight_layout()
     if path is not None:
         fig.savefig(path, format="png")
     return fig
