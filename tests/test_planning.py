@@ -311,7 +311,7 @@ def _bad_inputs(tmp: Path, run_dir: Path) -> list[tuple[list[str], str]]:
         (["--depth", str(good), "--intrinsics", "15", "15", "7.5", *model], "expected 4 arguments"),
         (["--depth", str(good), "--intrinsics", "15", "nan", "7", "5", *model], "must be finite"),
         (["--depth", str(good), *intrinsics, "--model", str(tmp / "nowhere"), "--out", str(tmp / "o")], "--model"),
-        (["--depth", str(good), *intrinsics, "--model", "gacnn", "--out", str(tmp / "o")], "--model gacnn"),
+        (["--depth", str(good), *intrinsics, "--model", "no-such-model", "--out", str(tmp / "o")], "--model no-such-model"),
         (["--depth", str(good), *intrinsics, *model, "--max-depth", "0.1"], "no pixel"),
         (["--depth", str(good), *intrinsics, *model, "--candidates", "0"], "positive integer"),
         (["--depth", str(good), *intrinsics, *model, "--se2", "--se3"], "not allowed with"),
@@ -326,6 +326,23 @@ def test_cli_plan_bad_input_is_one_line_and_exit_2(tmp_path, run_dir, capsys):
         assert len(lines) == 1 and lines[0].startswith("vacgrasp: error: "), (argv, stderr)
         assert message in lines[0] and "Traceback" not in stderr, (argv, lines[0])
     assert not (tmp_path / "out" / "grasps.json").exists()
+
+
+def test_cli_plan_passes_model_names_to_load_model(
+    images, predictor, tmp_path, capsys, monkeypatch
+):
+    """`--model NAME` reaches `checkpoint.load_model` unchanged (bundled names work as soon as
+    `load_model` knows them); the default is "gacnn"."""
+    from vacgrasp_jax import checkpoint
+
+    asked = []
+    monkeypatch.setattr(checkpoint, "load_model", lambda name: asked.append(name) or predictor)
+    npy = tmp_path / "depth.npy"
+    np.save(npy, images["down"][0])
+    common = ["--depth", str(npy), *_intrinsics(), "--candidates", str(N)]
+    assert _plan_cli(capsys, *common, "--model", "cnn", "--out", str(tmp_path / "a"))[0] == 0
+    assert _plan_cli(capsys, *common, "--out", str(tmp_path / "b"))[0] == 0
+    assert asked == ["cnn", "gacnn"]
 
 
 def test_read_depth_image_units(tmp_path):
