@@ -999,7 +999,9 @@ def build_parser() -> argparse.ArgumentParser:
         "export", help="write a trained network as ONNX, to run without JAX (the onnx extra)"
     )
     export.add_argument(
-        "--model", required=True, help="run folder of a trained network (as `evaluate --run`)"
+        "--model",
+        required=True,
+        help="a shipped model (gacnn, cnn) or a run folder of a trained network",
     )
     export.add_argument("--onnx", required=True, metavar="FILE", help="ONNX file to write")
     export.add_argument("--which", choices=("best", "latest"), default="best", help="checkpoint")
