@@ -695,6 +695,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
             f"{path}: {info['network']} {config.name}, step {predictor.step}, "
             f"{info['bytes'] / 1e6:.2f} MB, input patches (B, 3, 24, 24) -> q_hat (B,){check}"
         )
+    return 0
 
 
 def _level(text: str) -> int:
@@ -780,6 +781,7 @@ def _cmd_scene_show(args: argparse.Namespace) -> int:
 
     plot_scene(scene, library, path=out)
     print(out)
+    return 0
 
 
 # The frame `vacgrasp plan` reports in (planning.plan_grasps without a camera pose).

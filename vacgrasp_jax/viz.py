@@ -356,6 +356,10 @@ def plot_scene(scene, library, path: str | Path | None = None, title: str | None
         f"{len(scene.objects)} objects"
     )
     fig.suptitle(heading, fontsize=10)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, format="png")
+    return fig
 
 
 def plot_plan(
