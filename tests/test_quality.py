@@ -412,6 +412,7 @@ def value_and_grads(mesh, center, approach):
     return jax.value_and_grad(quality, argnums=(0, 1))(center, approach)
 
 
+@pytest.mark.slow  # ~15 s of its own compiles; keeps the default suite under 5 minutes
 def test_gradients_are_finite(box, spheres):
     mesh_30, _ = spheres[0.030]
     off_pole = np.array([0.005, 0.0, math.sqrt(0.030**2 - 0.005**2)])

@@ -307,6 +307,7 @@ def test_cli_bad_config_and_output(tmp_path):
     )
 
 
+@pytest.mark.slow  # ~13 s (a synthesis program of its own); keeps the default suite under 5 minutes
 def test_broken_mesh_is_skipped_and_recorded(tmp_path):
     folder = tmp_path / "meshes"
     folder.mkdir()
