@@ -708,16 +708,6 @@ def _level(text: str) -> int:
     return value
 
 
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return value
-
-
 def _objects_folder(text: str | None) -> Path | None:
     if text is None:
         return None
@@ -1025,7 +1015,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--level", type=_level, required=True,
         help="Table I level 1–9: 3·complexity + distribution + 1",
     )  # fmt: skip
-    make.add_argument("--seed", type=_seed, default=0, help="scene seed (default 0)")
+    make.add_argument("--seed", type=_nonnegative_int, default=0, help="scene seed (default 0)")
     make.add_argument(
         "--objects", default=None, metavar="FOLDER",
         help="mesh folder to draw objects from (default: the embedded objects)",

@@ -655,21 +655,10 @@ def drop_pile(
         radius = body.shape.radius * body.scale
         angle, r = rng.uniform(0, 2 * math.pi), spread * math.sqrt(rng.uniform())
         com_world = np.array([r * math.cos(angle), r * math.sin(angle), sim.top() + radius + 0.005])
-        rotation = _quat_to_matrix(body.quaternion)
+        rotation = trimesh.transformations.quaternion_matrix(body.quaternion)[:3, :3]
         position = com_world - rotation @ (body.shape.center_of_mass * body.scale)
         sim.release(i, position, body.quaternion)
         sim.run(per_drop)
     sim.walls_off()
     settled = sim.run(config.max_time)
     return sim.result(), sim.log(settled, start)
-
-
-def _quat_to_matrix(q) -> np.ndarray:
-    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )

@@ -507,9 +507,8 @@ def _closer_than(a: _Footprint, b: _Footprint, gap: float, cell: float) -> bool:
 
 
 def _rotation(quaternion) -> np.ndarray:
-    from vacgrasp_jax.physics import _quat_to_matrix
-
-    return _quat_to_matrix(quaternion)
+    """(3, 3) rotation of a (w, x, y, z) quaternion (normalised)."""
+    return trimesh.transformations.quaternion_matrix(quaternion)[:3, :3]
 
 
 def _yaw_quaternion(yaw: float) -> np.ndarray:
@@ -518,7 +517,9 @@ def _yaw_quaternion(yaw: float) -> np.ndarray:
 
 def _footprint(points: np.ndarray, scale: float, position, quaternion, cell: float) -> _Footprint:
     """The footprint of surface points (n, 3) [m, scale 1] at a pose."""
-    world = (points * scale) @ _rotation(quaternion).T + np.asarray(position)
+    world = (points * scale) @ trimesh.transformations.quaternion_matrix(quaternion)[
+        :3, :3
+    ].T + np.asarray(position)
     return _Footprint.of(world[:, :2], cell)
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import trimesh
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import PolyCollection
 from matplotlib.figure import Figure
@@ -261,17 +262,6 @@ def plot_learning_curves(runs: dict[str, str | Path], path: str | Path, *, title
     return path
 
 
-def _quaternion_matrix(q) -> np.ndarray:
-    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 def plot_scene(scene, library, path: str | Path | None = None, title: str | None = None) -> Figure:
     """A clutter scene from the top (x–y) and from the side (x–z, looking along +y), in cm.
 
@@ -308,7 +298,7 @@ def plot_scene(scene, library, path: str | Path | None = None, title: str | None
     z_top = 0.0
     for index, obj in enumerate(scene.objects):
         mesh = library[obj.name]
-        rotation = _quaternion_matrix(obj.quaternion)
+        rotation = trimesh.transformations.quaternion_matrix(obj.quaternion)[:3, :3]
         vertices = (np.asarray(mesh.vertices, np.float64) * obj.scale) @ rotation.T + obj.position
         triangles = vertices[np.asarray(mesh.faces)]
         normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
