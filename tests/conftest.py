@@ -20,21 +20,21 @@ def shared_meshes_dir() -> Path:
     return Path(os.environ.get("VACGRASP_MESHES", REPO.parent / "shared" / "meshes"))
 
 
-@pytest.fixture(scope="session")
-def ycb_fixture_dir() -> Path:
-    path = shared_meshes_dir() / "ycb-fixture"
+def _mesh_folder(name: str, what: str) -> Path:
+    """The shared mesh folder `name`, or a skip that says where it was looked for."""
+    path = shared_meshes_dir() / name
     if not path.is_dir():
         pytest.skip(
-            f"YCB fixture meshes not found at {path} (set VACGRASP_MESHES to the meshes folder)"
+            f"YCB {what} meshes not found at {path} (set VACGRASP_MESHES to the meshes folder)"
         )
     return path
+
+
+@pytest.fixture(scope="session")
+def ycb_fixture_dir() -> Path:
+    return _mesh_folder("ycb-fixture", "fixture")
 
 
 @pytest.fixture(scope="session")
 def ycb_bench_dir() -> Path:
-    path = shared_meshes_dir() / "ycb-bench"
-    if not path.is_dir():
-        pytest.skip(
-            f"YCB bench meshes not found at {path} (set VACGRASP_MESHES to the meshes folder)"
-        )
-    return path
+    return _mesh_folder("ycb-bench", "bench")
