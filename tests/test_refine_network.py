@@ -60,6 +60,7 @@ def test_soft_patches_are_the_hard_patches_in_value():
     np.testing.assert_allclose(np.asarray(soft), np.asarray(hard), rtol=1e-6, atol=1e-9)
 
 
+@pytest.mark.slow  # the q̂ test below checks this derivative inside the network's
 def test_soft_patch_gradient_matches_finite_differences(x64):
     """The surrogate's derivative (what the straight-through patches hand back) against central
     differences of the surrogate itself, in float64, in the contact point and the approach."""
@@ -88,6 +89,37 @@ def test_soft_patch_gradient_matches_finite_differences(x64):
         np.testing.assert_allclose(grad_c[k], fd_c, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(grad_d[k], fd_d, rtol=1e-5, atol=1e-6)
     assert float(jnp.linalg.norm(grad_c[:2])) > 0  # a slide across the surface has a gradient
+
+
+def test_q_hat_gradient_through_the_network_matches_finite_differences(x64):
+    """q̂ of a float64 network on the surrogate patches, as a function of the grasp: its
+    gradient (what refinement climbs, up to the straight-through values) against central
+    differences, in the contact point and the approach."""
+    config = model_config("tiny", widths=(8, 16), blocks=(1, 1), strides=(1, 2), dtype="float64")
+    apply, variables = Predictor(config, {}, 0, {}, create_model(config, seed=3)).functional()
+    points = jnp.asarray(bumpy_cloud(seed=1), jnp.float64)
+    valid = jnp.ones(len(points), bool)
+
+    @jax.jit
+    def q_hat(center, approach):
+        frame = frame_from_approach(approach / jnp.linalg.norm(approach))[None]
+        soft = soft_patches_from_points(
+            points, valid, center[None], frame, GRIPPER, straight_through=False
+        )
+        return apply(variables, soft)[0]
+
+    center = jnp.asarray([0.003, -0.002, 0.001])
+    approach = jnp.asarray([0.1, -0.15, -1.0])
+    assert q_hat(center, approach).dtype == jnp.float64
+    grad_c, grad_d = jax.jit(jax.grad(q_hat, argnums=(0, 1)))(center, approach)
+    step = 1e-7  # small: the bilinear weights and the LeakyReLUs have kinks
+    for k in range(3):
+        e = jnp.zeros(3).at[k].set(step)
+        fd_c = (q_hat(center + e, approach) - q_hat(center - e, approach)) / (2 * step)
+        fd_d = (q_hat(center, approach + e) - q_hat(center, approach - e)) / (2 * step)
+        np.testing.assert_allclose(grad_c[k], fd_c, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(grad_d[k], fd_d, rtol=1e-4, atol=1e-6)
+    assert float(jnp.linalg.norm(grad_c)) > 0 and float(jnp.linalg.norm(grad_d)) > 0
 
 
 @pytest.fixture(scope="module")

@@ -291,7 +291,11 @@ def _pure_apply(forward: Callable) -> Callable:
     the programs that take it as a static argument."""
 
     def apply(variables, patches):
-        return forward(variables[0], variables[1], jnp.asarray(patches, jnp.float32))
+        # float64 patches stay float64 (a float64 model's gradient checks); others become float32.
+        patches = jnp.asarray(patches)
+        if patches.dtype != jnp.float64:
+            patches = patches.astype(jnp.float32)
+        return forward(variables[0], variables[1], patches)
 
     return apply
 

@@ -43,7 +43,17 @@ from vacgrasp_jax.data.config import dataclass_from_dict
 
 PATCH_SIZE = 24
 _CHANNEL_INDEX = {"x": 0, "y": 1, "z": 2}
-_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
+_DTYPES = {
+    "float32": jnp.float32,
+    "bfloat16": jnp.bfloat16,
+    "float16": jnp.float16,
+    "float64": jnp.float64,
+}
+
+
+def _widened(x: jax.Array) -> jax.Array:
+    """x in float32 at least: gates and logits of bf16/f16 models in float32, float64 kept."""
+    return x.astype(jnp.promote_types(x.dtype, jnp.float32))
 
 
 def _dtype_name(dtype: Any) -> str:
@@ -67,8 +77,9 @@ class ModelConfig:
       input_scale: patches are multiplied by this before the stem [1/m]; 40 = 1/r_G puts the pad
         footprint at ±1, so BatchNorm's running variance (initialised at 1) starts near its target
         instead of ~10⁴ times too large for coordinates in metres.
-      dtype: compute dtype name ("float32" or "bfloat16"); parameters stay float32. A JAX dtype such
-        as `jnp.bfloat16` is accepted and stored by name, so the config stays JSON-serialisable.
+      dtype: compute dtype name ("float32", "bfloat16", "float16", or "float64" for gradient
+        checks under `jax_enable_x64`); parameters stay float32. A JAX dtype such as
+        `jnp.bfloat16` is accepted and stored by name, so the config stays JSON-serialisable.
       reduction: channel-gate MLP bottleneck C → max(1, C // reduction) → C.
       spatial_kernel: kernel size of the spatial gate's convolution over [max, mean] maps.
       dropout: dropout rate of the head.
@@ -389,7 +400,7 @@ class ChannelGate(nnx.Module):
         """x: (B, H, W, C) → gate (B, C) in (0, 1)."""
         pooled = jnp.stack([x.mean(axis=(1, 2)), x.max(axis=(1, 2))])  # (2, B, C)
         logits = self.fc2(jax.nn.relu(self.fc1(pooled))).sum(axis=0)
-        return jax.nn.sigmoid(logits.astype(jnp.float32))
+        return jax.nn.sigmoid(_widened(logits))
 
 
 class SpatialGate(nnx.Module):
@@ -403,7 +414,7 @@ class SpatialGate(nnx.Module):
         """x: (B, H, W, C) → gate (B, H, W) in (0, 1)."""
         pooled = jnp.stack([x.max(axis=-1), x.mean(axis=-1)], axis=-1)
         logits = self.bn(self.conv(pooled), use_running_average=not train)
-        return jax.nn.sigmoid(logits[..., 0].astype(jnp.float32))
+        return jax.nn.sigmoid(_widened(logits[..., 0]))
 
 
 class CBAM(nnx.Module):
@@ -510,9 +521,10 @@ class GACNN(nnx.Module):
     def head_logit(
         self, features: jax.Array, train: bool = False, rngs: nnx.Rngs | jax.Array | None = None
     ) -> jax.Array:
-        """Last feature map (B, h, w, C) → logit (B,) float32 (dropout, average pool, linear)."""
+        """Last feature map (B, h, w, C) → logit (B,) float32, float64 for a float64 model
+        (dropout, average pool, linear)."""
         x = self.dropout(features, deterministic=not train, rngs=rngs)
-        return self.head(x.mean(axis=(1, 2)))[:, 0].astype(jnp.float32)
+        return _widened(self.head(x.mean(axis=(1, 2)))[:, 0])
 
     def __call__(
         self,
