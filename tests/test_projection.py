@@ -142,11 +142,11 @@ def test_quality_is_unchanged_by_the_fallback(meshes):
     assert not np.any(first_pass.overflow)
     small = dataclasses.replace(QUARTER, fallback_factor=1)  # what `grasp_quality` runs first
     assert np.any(_batch_jit(mesh, centers, approaches, rolls, GRIPPER, small, False).overflow)
-    expected = grasp_quality(mesh, centers, approaches)
+    # The reference: the full-size lists in one pass (nothing overflowed there).
     recovered = grasp_quality(mesh, centers, approaches, settings=QUARTER)
-    assert not np.any(expected.overflow) and not np.any(recovered.overflow)
-    np.testing.assert_allclose(recovered.q, expected.q, atol=1e-6)
-    np.testing.assert_array_equal(recovered.n_contact, expected.n_contact)
+    assert not np.any(recovered.overflow)
+    np.testing.assert_allclose(recovered.q, first_pass.q, atol=1e-6)
+    np.testing.assert_array_equal(recovered.n_contact, first_pass.n_contact)
 
 
 def test_fallback_settings():
