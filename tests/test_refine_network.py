@@ -200,3 +200,13 @@ def test_bad_input_is_one_clear_error(predictor):
         refine_with_network(predictor, depth, CAMERA, good, good + 1, steps=-1)
     with pytest.raises(ValueError, match="cone_angle"):
         refine_with_network(predictor, depth, CAMERA, good, good + 1, cone_angle=2.0)
+
+
+def test_refine_policies_are_made_by_name(predictor):
+    from vacgrasp_jax.grasping.policies import METHODS, REFINE_TOP_K, make_policy
+
+    for method in ("gacnn-se2-refine", "cnn-se3-refine"):
+        assert method in METHODS
+        policy = make_policy(method, models={"gacnn": predictor, "cnn": predictor})
+        assert policy.refine_top_k == REFINE_TOP_K and policy.mode == method.split("-")[1]
+    assert make_policy("gacnn-se2", models={"gacnn": predictor}).refine_top_k == 0

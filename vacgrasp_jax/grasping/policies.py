@@ -16,10 +16,12 @@ meshes). All of them draw their candidates, approaches and patches through `plan
       image) to its centroid;
   oracle: our simulator on the true scene meshes (`judge.oracle_quality`), SE(3): an upper
       bound on what the candidates allow, not a competitor;
-  gacnn-se3-refine (and cnn-se3-refine): the network's SE(3) plan with its best `refine_top_k`
-      (8) candidates refined by gradient ascent on q̂ through the patch builder
-      (`grasping.refine.refine_plan`: 10 steps, no mesh) and ranked again (measured: within the
-      noise of the unrefined network in the benchmark; see `grasping.refine` for why).
+  gacnn-se3-refine, gacnn-se2-refine (and the cnn-*-refine twins): the network's plan with its
+      best `refine_top_k` (8) candidates refined by gradient ascent on q̂ through the patch
+      builder (`grasping.refine.refine_plan`: 10 steps, the approach within 15° of the start's,
+      no mesh) and ranked again. From SE(2) starts the ascent turns the top-down approach toward
+      the surface and raises the simulator's q; from SE(3) starts, already along the estimated
+      normal, it does not (README, "Through the network").
 
 Candidates come from the view's object mask (points observed above the table); `n_candidates`
 is configurable and every result records how many were real (`n_candidates` of the result).
@@ -61,6 +63,8 @@ METHODS = (
     "oracle",
     "gacnn-se3-refine",
     "cnn-se3-refine",
+    "gacnn-se2-refine",
+    "cnn-se2-refine",
 )
 # Candidates the *-refine methods refine (10 steps of `refine_with_network` each).
 REFINE_TOP_K = 8

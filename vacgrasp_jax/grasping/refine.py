@@ -12,10 +12,13 @@ almost no gradient. The patches here are `patches.soft_patches_from_points`: in 
 hard binning's (the network scores the very patch the planner would), in derivative a bilinear
 soft binning's (each point splatted onto the four nearest cell centres, cells blending into the
 fill value as they empty): a straight-through estimator. `tests/test_refine_network.py` checks
-the surrogate against central differences; `benchmarks/bench_refine_network.py` measures whether
-its steps climb the simulator's q on the true meshes. They do not (README, "Through the
-network"): q̂ rises by ~0.15, the simulator's q falls more often than it rises. The network ranks
-candidates well; its local slope in the grasp frame is not the simulator's.
+the surrogate, and q̂ of a float64 network on it, against central differences;
+`benchmarks/bench_refine_network.py` measures whether its steps climb the simulator's q on the
+true meshes, beside random moves of the same size (README, "Through the network"). From
+top-down (SE(2)) starts they do: the approach turns toward the surface, and ten steps raise q by
+~0.1 on average, 69 % of grasps up, where random turns lose. From SE(3) starts, whose approach is
+already the cloud's normal, every turn loses q, the network's less than random ones; lateral
+moves alone are neutral (the network's slope across the surface is within its error).
 
 Constraints, after every step (Adam on the contact point's shift from its start in units of
 `length_scale` and on the approach as a 3-vector, as `refine_grasps`):
@@ -30,7 +33,7 @@ Constraints, after every step (Adam on the contact point's shift from its start 
 
 An iterate is admissible when cloud points lie on its axis and it keeps the constraints; the
 grasp returned is the best admissible iterate by q̂, the start included, so q̂ never drops.
-Whether q̂'s gain is a real gain is the network's accuracy, and on our networks it is not (above).
+Whether q̂'s gain is a real gain is the network's accuracy (above).
 """
 
 from __future__ import annotations
