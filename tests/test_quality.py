@@ -440,6 +440,7 @@ def as_float64(mesh):
 
 
 def central_differences(mesh, center, approach, wrt: str, step: float) -> np.ndarray:
+    """Central differences of q, evaluated by `value_and_grads`' own program (no second compile)."""
     out = []
     for e in np.eye(3):
         qs = []
@@ -449,13 +450,7 @@ def central_differences(mesh, center, approach, wrt: str, step: float) -> np.nda
                 if wrt == "center"
                 else (center, approach + sign * step * e)
             )
-            qs.append(
-                float(
-                    grasp_quality(
-                        mesh, jnp.asarray(c), jnp.asarray(d), GRIPPER, settings=SETTINGS
-                    ).q
-                )
-            )
+            qs.append(float(value_and_grads(mesh, jnp.asarray(c), jnp.asarray(d))[0]))
         out.append((qs[0] - qs[1]) / (2 * step))
     return np.array(out)
 
