@@ -113,7 +113,7 @@ def plot(rows: list[dict], out: Path) -> None:
         )
         for r in mine:
             ax.annotate(
-                r["label"],
+                f"{r['label']} ({r['patches_seen'] / 1000:.0f}k)",
                 (r["infer_patches_per_s"], r["val_r2"]),
                 textcoords="offset points",
                 xytext=(5, 4),
