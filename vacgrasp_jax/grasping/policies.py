@@ -19,9 +19,9 @@ meshes). All of them draw their candidates, approaches and patches through `plan
   gacnn-se3-refine, gacnn-se2-refine (and the cnn-*-refine twins): the network's plan with its
       best `refine_top_k` (8) candidates refined by gradient ascent on q̂ through the patch
       builder (`grasping.refine.refine_plan`: 10 steps, the approach within 15° of the start's,
-      no mesh) and ranked again. From SE(2) starts the ascent turns the top-down approach toward
-      the surface and raises the simulator's q; from SE(3) starts, already along the estimated
-      normal, it does not (README, "Through the network").
+      no mesh) and ranked again. From SE(2) starts the ascent tilts the top-down approach and
+      raises the simulator's q; from SE(3) starts, already along the estimated normal, it does
+      not (README, "Through the network").
 
 Candidates come from the view's object mask (points observed above the table); `n_candidates`
 is configurable and every result records how many were real (`n_candidates` of the result).

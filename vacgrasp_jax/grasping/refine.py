@@ -15,7 +15,7 @@ fill value as they empty): a straight-through estimator. `tests/test_refine_netw
 the surrogate, and q̂ of a float64 network on it, against central differences;
 `benchmarks/bench_refine_network.py` measures whether its steps climb the simulator's q on the
 true meshes, beside random moves of the same size (README, "Through the network"). From
-top-down (SE(2)) starts they do: the approach turns toward the surface, and ten steps raise q by
+top-down (SE(2)) starts they do: the approach turns the way q rises, and ten steps raise q by
 ~0.1 on average, 69 % of grasps up, where random turns lose. From SE(3) starts, whose approach is
 already the cloud's normal, every turn loses q, the network's less than random ones; lateral
 moves alone are neutral (the network's slope across the surface is within its error).
