@@ -60,7 +60,7 @@ def test_soft_patches_are_the_hard_patches_in_value():
     np.testing.assert_allclose(np.asarray(soft), np.asarray(hard), rtol=1e-6, atol=1e-9)
 
 
-@pytest.mark.slow  # the q̂ test below checks this derivative inside the network's
+@pytest.mark.slow  # covered by the q̂ test below, which checks this derivative through a network
 def test_soft_patch_gradient_matches_finite_differences(x64):
     """The surrogate's derivative (what the straight-through patches hand back) against central
     differences of the surrogate itself, in float64, in the contact point and the approach."""
