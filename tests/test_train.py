@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import gc
 import hashlib
 import itertools
 import json
@@ -250,9 +249,6 @@ def _one_line_error(path, which="latest") -> str:
     return message
 
 
-# Orbax leaves the failed reads' coroutines to the garbage collector, which reports them as
-# "exception ignored"; they are collected inside this test (below), where they are expected.
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_bad_checkpoints_give_clear_errors(reference_run, tmp_path):
     assert "no such checkpoint directory" in _one_line_error(tmp_path / "missing")
     (tmp_path / "empty").mkdir()
@@ -266,7 +262,6 @@ def test_bad_checkpoints_give_clear_errors(reference_run, tmp_path):
                 file.write_bytes(file.read_bytes()[: file.stat().st_size // 2])
         message = _one_line_error(run)
         assert f"latest/{STEPS}" in message and "unreadable checkpoint" in message
-    gc.collect()
 
     removed = tmp_path / "removed"
     shutil.copytree(reference_run.out_dir, removed)
