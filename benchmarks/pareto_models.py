@@ -19,16 +19,14 @@ import argparse
 import json
 import logging
 import statistics
-import time
 from pathlib import Path
 
-import jax
 import matplotlib
-import numpy as np
 
 matplotlib.use("Agg")
 logging.getLogger("matplotlib.font_manager").setLevel(logging.ERROR)
 import matplotlib.pyplot as plt  # noqa: E402
+from bench_models import _median_seconds, _patches  # noqa: E402  (this folder's timing helpers)
 
 from vacgrasp_jax.learn.checkpoint import load_model  # noqa: E402
 from vacgrasp_jax.learn.models import count_params_analytic  # noqa: E402
@@ -61,16 +59,9 @@ def _training(folder: Path) -> dict:
 
 
 def _inference_rate(predictor, runs: int) -> float:
-    patches = jax.numpy.asarray(
-        np.random.default_rng(0).normal(0.0, 0.01, (BATCH, 3, 24, 24)).astype(np.float32)
-    )
-    jax.block_until_ready(predictor.predict(patches))
-    times = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        jax.block_until_ready(predictor.predict(patches))
-        times.append(time.perf_counter() - start)
-    return BATCH / statistics.median(times)
+    """Patches/s of `predictor.predict` at batch 256, as `bench_models` times it."""
+    patches = _patches(BATCH)
+    return BATCH / _median_seconds(lambda: predictor.predict(patches), runs)
 
 
 def measure(label: str, where: str | Path, folder: Path | None, runs: int) -> dict:
