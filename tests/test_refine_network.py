@@ -60,13 +60,11 @@ def test_soft_patches_are_the_hard_patches_in_value():
     np.testing.assert_allclose(np.asarray(soft), np.asarray(hard), rtol=1e-6, atol=1e-9)
 
 
-@pytest.mark.slow  # covered by the q̂ test below, which checks this derivative through a network
-def test_soft_patch_gradient_matches_finite_differences(x64):
-    """The surrogate's derivative (what the straight-through patches hand back) against central
-    differences of the surrogate itself, in float64, in the contact point and the approach."""
+def of_the_grasp(readout):
+    """f(center, approach) = readout(surrogate patch (3, 24, 24)) of one grasp on a fixed bumpy
+    cloud, in float64, jitted."""
     points = jnp.asarray(bumpy_cloud(seed=1), jnp.float64)
     valid = jnp.ones(len(points), bool)
-    weights = jnp.asarray(np.random.default_rng(2).normal(size=(3, 24, 24)))
 
     @jax.jit
     def f(center, approach):
@@ -74,20 +72,39 @@ def test_soft_patch_gradient_matches_finite_differences(x64):
         soft = soft_patches_from_points(
             points, valid, center[None], frame, GRIPPER, straight_through=False
         )
-        return jnp.sum(weights * soft[0])
+        return readout(soft)
 
-    center = jnp.asarray([0.003, -0.002, 0.001])
-    approach = jnp.asarray([0.1, -0.15, -1.0])
-    grad_c, grad_d = jax.jit(jax.grad(f, argnums=(0, 1)))(center, approach)
+    return f
+
+
+# NumPy float64: they become float64 JAX arrays inside the x64 tests.
+CENTER = np.array([0.003, -0.002, 0.001])
+APPROACH = np.array([0.1, -0.15, -1.0])
+
+
+def gradient_and_central_differences(f, step):
+    """(∂f/∂center, ∂f/∂approach) at (CENTER, APPROACH) by jax.grad, and the same by central
+    differences of f."""
+    c, d = jnp.asarray(CENTER), jnp.asarray(APPROACH)
+    assert c.dtype == d.dtype == jnp.float64
+    grads = jax.jit(jax.grad(f, argnums=(0, 1)))(c, d)
+    e = jnp.eye(3) * step
+    fd_c = jnp.stack([f(c + e[k], d) - f(c - e[k], d) for k in range(3)])
+    fd_d = jnp.stack([f(c, d + e[k]) - f(c, d - e[k]) for k in range(3)])
+    return grads, (fd_c / (2 * step), fd_d / (2 * step))
+
+
+@pytest.mark.slow  # covered by the q̂ test below, which checks this derivative through a network
+def test_soft_patch_gradient_matches_finite_differences(x64):
+    """The surrogate's derivative (what the straight-through patches hand back) against central
+    differences of the surrogate itself, in float64, in the contact point and the approach."""
+    weights = jnp.asarray(np.random.default_rng(2).normal(size=(3, 24, 24)))
+    f = of_the_grasp(lambda soft: jnp.sum(weights * soft[0]))
     # Small steps: the bilinear weights have kinks on the cell-centre lines (a point lies within
     # 1e-6 m of one for some coordinates of this cloud).
-    step = 1e-8
-    for k in range(3):
-        e = jnp.zeros(3).at[k].set(step)
-        fd_c = (f(center + e, approach) - f(center - e, approach)) / (2 * step)
-        fd_d = (f(center, approach + e) - f(center, approach - e)) / (2 * step)
-        np.testing.assert_allclose(grad_c[k], fd_c, rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(grad_d[k], fd_d, rtol=1e-5, atol=1e-6)
+    (grad_c, grad_d), (fd_c, fd_d) = gradient_and_central_differences(f, step=1e-8)
+    np.testing.assert_allclose(grad_c, fd_c, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(grad_d, fd_d, rtol=1e-5, atol=1e-6)
     assert float(jnp.linalg.norm(grad_c[:2])) > 0  # a slide across the surface has a gradient
 
 
@@ -97,28 +114,12 @@ def test_q_hat_gradient_through_the_network_matches_finite_differences(x64):
     differences, in the contact point and the approach."""
     config = model_config("tiny", widths=(8, 16), blocks=(1, 1), strides=(1, 2), dtype="float64")
     apply, variables = Predictor(config, {}, 0, {}, create_model(config, seed=3)).functional()
-    points = jnp.asarray(bumpy_cloud(seed=1), jnp.float64)
-    valid = jnp.ones(len(points), bool)
-
-    @jax.jit
-    def q_hat(center, approach):
-        frame = frame_from_approach(approach / jnp.linalg.norm(approach))[None]
-        soft = soft_patches_from_points(
-            points, valid, center[None], frame, GRIPPER, straight_through=False
-        )
-        return apply(variables, soft)[0]
-
-    center = jnp.asarray([0.003, -0.002, 0.001])
-    approach = jnp.asarray([0.1, -0.15, -1.0])
-    assert q_hat(center, approach).dtype == jnp.float64
-    grad_c, grad_d = jax.jit(jax.grad(q_hat, argnums=(0, 1)))(center, approach)
-    step = 1e-7  # small: the bilinear weights and the LeakyReLUs have kinks
-    for k in range(3):
-        e = jnp.zeros(3).at[k].set(step)
-        fd_c = (q_hat(center + e, approach) - q_hat(center - e, approach)) / (2 * step)
-        fd_d = (q_hat(center, approach + e) - q_hat(center, approach - e)) / (2 * step)
-        np.testing.assert_allclose(grad_c[k], fd_c, rtol=1e-4, atol=1e-6)
-        np.testing.assert_allclose(grad_d[k], fd_d, rtol=1e-4, atol=1e-6)
+    q_hat = of_the_grasp(lambda soft: apply(variables, soft)[0])
+    assert q_hat(CENTER, APPROACH).dtype == jnp.float64
+    # Small steps: the bilinear weights and the LeakyReLUs have kinks.
+    (grad_c, grad_d), (fd_c, fd_d) = gradient_and_central_differences(q_hat, step=1e-7)
+    np.testing.assert_allclose(grad_c, fd_c, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(grad_d, fd_d, rtol=1e-4, atol=1e-6)
     assert float(jnp.linalg.norm(grad_c)) > 0 and float(jnp.linalg.norm(grad_d)) > 0
 
 
