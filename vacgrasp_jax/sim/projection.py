@@ -101,6 +101,13 @@ def _rows(x: jax.Array, idx: jax.Array) -> jax.Array:
     return x.reshape(b * n, *x.shape[2:])[idx + n * jnp.arange(b, dtype=idx.dtype)[:, None]]
 
 
+def _scan(op, x: jax.Array) -> jax.Array:
+    """Inclusive scan of `op` along axis 1. `lax.cumsum` and `lax.cummax` lower to a reduce-window
+    on CPU, ~2.5× slower than this work-efficient tree on the lists' 2k–8k entries (integers, so
+    the order of additions does not matter)."""
+    return jax.lax.associative_scan(op, x, axis=1)
+
+
 def _first_indices(mask: jax.Array, size: int, block: int = 16):
     """Per grasp, the indices of the first `size` True entries of `mask` (B, n), their validity,
     and the number of True entries (B,) (more than `size`: some were dropped).
@@ -135,13 +142,13 @@ def _expand(counts: jax.Array, payload: jax.Array, payload_bits: int, size: int)
     b, n = counts.shape
     if n >= 2 ** (31 - payload_bits):
         raise ValueError(f"projection: {n} items do not fit beside {payload_bits} payload bits")
-    ends = jnp.cumsum(counts, axis=1)
+    ends = _scan(jnp.add, counts)
     starts = ends - counts
     keys = (jnp.arange(n, dtype=jnp.int32) << payload_bits) | payload.astype(jnp.int32)
     rows = size * jnp.arange(b, dtype=jnp.int32)[:, None]
     first = jnp.where((counts > 0) & (starts < size), starts + rows, b * size)
     packed = jnp.zeros(b * size, jnp.int32).at[first.reshape(-1)].max(keys.reshape(-1), mode="drop")
-    packed = jax.lax.cummax(packed.reshape(b, size), axis=1)
+    packed = _scan(jnp.maximum, packed.reshape(b, size))
     item = packed >> payload_bits
     rank = jnp.arange(size, dtype=jnp.int32) - _rows(starts, item)
     total = ends[:, -1:]
@@ -186,13 +193,25 @@ def _faces_in_gcs(mesh: Mesh, ids: jax.Array, centers: jax.Array, frames: jax.Ar
     return coords
 
 
+def _clusters_in_gcs(mesh: Mesh, clusters: jax.Array, centers: jax.Array, frames: jax.Array):
+    """As `_faces_in_gcs` for all faces of `clusters` (B, k), (B, 16 k) each: one gather of a
+    cluster's 16 faces as a row (a gather per face costs ~2× more on CPU)."""
+    b, k = clusters.shape
+    rows = mesh.triangles.reshape(-1, CLUSTER_SIZE * 9)[clusters].reshape(b, k * CLUSTER_SIZE, 9)
+    coords = ()
+    for v in range(3):
+        coords += _to_gcs(centers, frames, *(rows[..., 3 * v + i] for i in range(3)))
+    return coords
+
+
 def cull_faces(
     mesh: Mesh, centers: jax.Array, frames: jax.Array, gripper: Gripper, max_clusters: int
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The faces of the clusters near each pad.
 
-    Returns their indices in `mesh` (B, n) with n = 16 `max_clusters`, their validity (B, n), and
-    the number of clusters near the pad (B,) (more than `max_clusters`: some were dropped).
+    Returns their indices in `mesh` (B, n) with n = 16 `max_clusters` (cluster after cluster, its
+    16 faces in order), their validity (B, n), and the number of clusters near the pad (B,) (more
+    than `max_clusters`: some were dropped).
     """
     spheres = jnp.broadcast_to(
         mesh.cluster_centers.T[:, None], (3, centers.shape[0], len(mesh.cluster_radii))
@@ -235,7 +254,9 @@ def surface_profiles(
     ids, valid, n_clusters = cull_faces(mesh, centers, frames, gripper, settings.max_clusters)
     # The lists are integer bookkeeping: built without gradients, which reach only the heights.
     fixed = jax.lax.stop_gradient((centers, frames))
-    ax, ay, az, bx, by, bz, cx, cy, cz = _faces_in_gcs(mesh, ids, *fixed)
+    ax, ay, az, bx, by, bz, cx, cy, cz = _clusters_in_gcs(
+        mesh, ids[:, ::CLUSTER_SIZE] // CLUSTER_SIZE, *fixed
+    )
 
     # Faces: turned towards the rays (clockwise seen from +z), within the band and the footprint.
     gx, gy = (ax + bx + cx) / 3, (ay + by + cy) / 3
@@ -341,8 +362,10 @@ def surface_profiles(
     lowest = hit.reshape(-1) & (z.reshape(-1) == jax.lax.stop_gradient(heights)[cell])
     winner = jnp.where(lowest, cell, b * cells)
     slope = slope.reshape(-1)
-    slope_min = jnp.full(b * cells, _MAX_SLOPE, dtype).at[winner].min(slope, mode="drop")
-    slope_max = jnp.full(b * cells, -_MAX_SLOPE, dtype).at[winner].max(slope, mode="drop")
+    # One scatter of (slope, −slope) pairs: the least and (negated) greatest at once.
+    bounds = jnp.full((b * cells, 2), _MAX_SLOPE, dtype)
+    bounds = bounds.at[winner].min(jnp.stack([slope, -slope], axis=1), mode="drop")
+    slope_min, slope_max = bounds[:, 0], -bounds[:, 1]
     shape = (b, n_spokes, n_profile)
     heights = heights.reshape(shape)
     demand = jnp.stack([n_clusters, n_crossings, n_samples], axis=1)
