@@ -241,7 +241,7 @@ class Mesh:
         (faces are stored in the leaf order of a median-split tree, so blocks are compact) [m].
       cluster_radii: (n_faces // 16,) their radii [m], negative for all-padding blocks.
       budget: static (clusters, crossings, samples) list sizes the projection needs on this mesh
-        (powers of two, measured by `budget.with_budget`), or None for `DEFAULT_LIMITS`.
+        (2ᵏ or 1.5 · 2ᵏ, measured by `budget.with_budget`), or None for `DEFAULT_LIMITS`.
     """
 
     triangles: jax.Array

@@ -8,8 +8,9 @@ either overflow on small dense meshes (every overflowing grasp is computed again
 waste work on large sparse ones. `with_budget` measures the demand of a mesh once, when it is
 loaded: the list sizes of `probe_grasps` random grasps (approach within 30° of the inward normal,
 wider than the usual 15–20° sampling cones), at generous limits, by the projection kernel itself.
-Each size is the largest demand seen with a margin, rounded up to a power of two, so that meshes
-still share compiles (one program per face bucket and budget).
+Each size is the largest demand seen with a margin, rounded up to a bucket 2ᵏ or 1.5 · 2ᵏ, so that
+meshes still share compiles (one program per face bucket and budget) while no list is more than
+1.5× the size it needs.
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ def measure_demand(
     probe = Settings(fallback_factor=16).fallback()
     return np.asarray(
         _demand(
-            mesh,
+            dataclasses.replace(mesh, budget=None),  # the probe's limits: one program either way
             jnp.asarray(centers, jnp.float32),
             jnp.asarray(approaches, jnp.float32),
             gripper,
@@ -60,14 +61,19 @@ def measure_demand(
     )
 
 
+def size_bucket(need: int) -> int:
+    """The smallest of 2ᵏ and 1.5 · 2ᵏ (k ≥ 2) that holds `need` (≥ 1)."""
+    size = 1 << (max(need, 1) - 1).bit_length()
+    return 3 * size // 4 if size >= 8 and 3 * size // 4 >= need else size
+
+
 def budget_from_demand(demand: np.ndarray, n_clusters: int) -> tuple[int, int, int]:
-    """List sizes from measured demands (B, 3): the largest × `MARGIN`, rounded up to a power of
-    two, at least `FLOOR`; clusters at most the mesh's `n_clusters`."""
+    """List sizes from measured demands (B, 3): the largest × `MARGIN`, at least `FLOOR`, rounded
+    up by `size_bucket`; clusters at most the mesh's `n_clusters`."""
     sizes = []
     for column, floor in zip(np.asarray(demand).T, FLOOR):
-        need = max(int(math.ceil(float(column.max()) * MARGIN)), floor)
-        sizes.append(1 << (need - 1).bit_length())
-    sizes[0] = min(sizes[0], 1 << (n_clusters - 1).bit_length())
+        sizes.append(size_bucket(max(int(math.ceil(float(column.max()) * MARGIN)), floor)))
+    sizes[0] = min(sizes[0], size_bucket(n_clusters))
     return tuple(sizes)
 
 
@@ -102,4 +108,4 @@ def with_budget(
     return dataclasses.replace(mesh, budget=budget_from_demand(demand, max(n_clusters, 1)))
 
 
-__all__ = ["DEFAULT_LIMITS", "budget_from_demand", "measure_demand", "with_budget"]
+__all__ = ["DEFAULT_LIMITS", "budget_from_demand", "measure_demand", "size_bucket", "with_budget"]
