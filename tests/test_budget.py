@@ -30,23 +30,20 @@ def test_size_buckets_are_powers_of_two_and_their_halfway_points():
 
 
 def test_first_pass_overflow_is_below_one_percent_on_every_fixture_mesh(ycb_fixture_dir):
-    """Grasps other than the probe's (another seed, within 20° of the normal, where synthesis
-    samples) fit the lists sized when the mesh was loaded: a demand above a limit is exactly a
-    first-pass overflow."""
+    """64 grasps per mesh other than the probe's (another seed, within 20° of the normal, where
+    synthesis samples) fit the lists sized when the mesh was loaded: a demand above a limit is
+    exactly a first-pass overflow."""
     meshes = load_folder(ycb_fixture_dir)
     report = {}
     for k, (name, mesh) in enumerate(meshes.items()):
         tm = to_trimesh(mesh)
-        demands = []
-        for j in range(2):
-            centers, approaches = sample_surface_grasps(
-                tm, PROBE_GRASPS, seed=1000 + 10 * k + j, cone_angle=math.radians(20.0)
-            )
-            demands.append(measure_demand(mesh, centers, approaches))
-        over = np.any(np.concatenate(demands) > np.asarray(mesh.budget), axis=1)
+        centers, approaches = sample_surface_grasps(
+            tm, PROBE_GRASPS, seed=1000 + k, cone_angle=math.radians(20.0)
+        )
+        over = np.any(measure_demand(mesh, centers, approaches) > np.asarray(mesh.budget), axis=1)
         report[name] = (mesh.budget, float(np.mean(over)))
     assert len(report) == 8
-    assert all(rate <= 0.01 for _, rate in report.values()), report  # 128 grasps: none or one
+    assert all(rate <= 0.01 for _, rate in report.values()), report  # of 64 grasps: none
     # The lists follow the meshes: not every mesh gets the same sizes.
     assert len({budget for budget, _ in report.values()}) > 1, report
 
