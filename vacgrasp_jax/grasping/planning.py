@@ -307,8 +307,9 @@ def _rank(quality, valid, index, centers, approaches, frames, patches, allowed, 
     )
 
 
-def _capped(window: tuple[int, int], camera: Camera) -> tuple[int, int]:
-    # A window of 2 H + 1 rows about any pixel of the image already holds the whole image.
+def capped_window(window: tuple[int, int], camera: Camera) -> tuple[int, int]:
+    """`window` (rows, columns) no larger than it can be useful: a window of 2 H + 1 rows about
+    any pixel of the image already holds the whole image."""
     return min(window[0], 2 * camera.height + 1), min(window[1], 2 * camera.width + 1)
 
 
@@ -316,7 +317,7 @@ def _capped(window: tuple[int, int], camera: Camera) -> tuple[int, int]:
 # The planner.
 
 
-def _host_depth(depth, who: str) -> np.ndarray:
+def host_depth(depth, who: str) -> np.ndarray:
     """The depth image as float32 on the host, non-finite pixels 0; a one-line ValueError
     (prefixed `who`) when it is not (H, W), negative or without a valid pixel. Checked on the host:
     a 640 × 480 image is a 1.2 MB copy and no eager device ops to compile."""
@@ -331,25 +332,29 @@ def _host_depth(depth, who: str) -> np.ndarray:
     return host
 
 
-def _camera_of(intrinsics: Camera | Sequence[float], shape: tuple[int, int]) -> Camera:
+def camera_of(
+    intrinsics: Camera | Sequence[float], shape: tuple[int, int], who: str = "plan_grasps"
+) -> Camera:
+    """The noiseless camera of a depth image of `shape` from a `Camera` or fx, fy, cx, cy; a
+    one-line ValueError (prefixed `who`) for intrinsics that do not fit the image."""
     h, w = shape
     if isinstance(intrinsics, Camera):
         if (intrinsics.height, intrinsics.width) != (h, w):
             raise ValueError(
-                f"plan_grasps: the camera is {intrinsics.width} × {intrinsics.height}, the depth "
+                f"{who}: the camera is {intrinsics.width} × {intrinsics.height}, the depth "
                 f"image {w} × {h}"
             )
         return intrinsics.replace(noise=0.0)
     values = [float(v) for v in intrinsics]
     if len(values) != 4:
-        raise ValueError(f"plan_grasps: intrinsics are fx, fy, cx, cy; got {len(values)} values")
+        raise ValueError(f"{who}: intrinsics are fx, fy, cx, cy; got {len(values)} values")
     fx, fy, cx, cy = values
     if not all(math.isfinite(v) for v in values) or fx <= 0 or fy <= 0:
-        raise ValueError(f"plan_grasps: invalid intrinsics {values} (fx, fy > 0, all finite)")
+        raise ValueError(f"{who}: invalid intrinsics {values} (fx, fy > 0, all finite)")
     return Camera(width=w, height=h, fx=fx, fy=fy, cx=cx, cy=cy, noise=0.0)
 
 
-def _bucket(depth: float) -> float:
+def depth_bucket(depth: float) -> float:
     """`depth` rounded down to a power of 2^(1/4) (few distinct window sizes, few compiles)."""
     return 2.0 ** (math.floor(4.0 * math.log2(depth)) / 4.0)
 
@@ -421,9 +426,9 @@ def plan_grasps(
         times.append((stage, now - clock))
         clock = now
 
-    host = _host_depth(depth, "plan_grasps")
+    host = host_depth(depth, "plan_grasps")
     nearest = float(host[host > 0].min())
-    camera = _camera_of(intrinsics, host.shape)
+    camera = camera_of(intrinsics, host.shape)
     frame = "camera" if camera_pose is None else "world"
     pose = np.asarray(DOWN_LOOKING_POSE if camera_pose is None else camera_pose, np.float32)
     if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
@@ -434,11 +439,13 @@ def plan_grasps(
         raise ValueError(f"plan_grasps: mask is {mask.shape}, the depth image {host.shape}")
     depth = jnp.asarray(host)
     if min_depth is None:
-        min_depth = _bucket(nearest)
+        min_depth = depth_bucket(nearest)
     elif not (min_depth > 0 and math.isfinite(min_depth)):
         raise ValueError(f"plan_grasps: min_depth must be positive, got {min_depth!r}")
-    patch_window = _capped(footprint_window(camera, gripper, min_depth, whole_band=True), camera)
-    disc_window = _capped(reach_window(camera, gripper.pad_radius, min_depth), camera)
+    patch_window = capped_window(
+        footprint_window(camera, gripper, min_depth, whole_band=True), camera
+    )
+    disc_window = capped_window(reach_window(camera, gripper.pad_radius, min_depth), camera)
     key = jax.random.key(int(seed)) if isinstance(seed, numbers.Integral) else seed
     lap("inputs", depth)
 

@@ -53,10 +53,10 @@ from vacgrasp_jax.geometry import frame_from_approach, normalize
 from vacgrasp_jax.grasping.planning import (
     DOWN_LOOKING_POSE,
     GraspPlan,
-    _bucket,
-    _camera_of,
-    _capped,
-    _host_depth,
+    camera_of,
+    capped_window,
+    depth_bucket,
+    host_depth,
 )
 from vacgrasp_jax.sim.refine import project_to_cone
 from vacgrasp_jax.types import Gripper
@@ -286,8 +286,8 @@ def refine_with_network(
         ("max_shift", max_shift),
     ):
         _check_positive(name, value)
-    host = _host_depth(depth, "refine_with_network")
-    camera = _camera_of(intrinsics, host.shape)
+    host = host_depth(depth, "refine_with_network")
+    camera = camera_of(intrinsics, host.shape, "refine_with_network")
     if camera_pose is None:
         # plan_grasps' camera-frame results: the down-looking table frame turned by `to_out`.
         pose = DOWN_LOOKING_POSE
@@ -296,9 +296,9 @@ def refine_with_network(
         pose = np.asarray(camera_pose, np.float32)
         to_out = np.eye(3, dtype=np.float32)
     # As plan_grasps: the window sized at the nearest depth, rounded down (few compiles).
-    nearest = _bucket(float(host[host > 0].min())) if min_depth is None else float(min_depth)
+    nearest = depth_bucket(float(host[host > 0].min())) if min_depth is None else float(min_depth)
     reach = math.hypot(gripper.pad_radius * math.sqrt(2.0), gripper.band_height) + max_shift
-    window = _capped(reach_window(camera, reach, nearest), camera)
+    window = capped_window(reach_window(camera, reach, nearest), camera)
     parts = [one.functional() for one in predictors]
     apply = _mean_apply(tuple(a for a, _ in parts))
     variables = tuple(v for _, v in parts)
