@@ -3,10 +3,33 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
-import jax
-import pytest
+# Compiling is most of the suite's time. XLA CPU's loop emitters compile the kernels in about half
+# the time of its default fusion emitters (and run them ~30% slower); results agree to float32
+# round-off (|Δq| ≤ 6e-6 over 1,024 YCB grasps). The suite uses them, the library and the
+# benchmarks keep XLA's defaults. Not where XLA_FLAGS already chooses the emitters, nor where this
+# XLA does not know the flag (an unknown flag aborts): a subprocess tries it first (~1 s).
+_LOOP_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
+
+
+def _compile_faster() -> None:
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_use_fusion_emitters" in flags:
+        return
+    flags = f"{flags} {_LOOP_EMITTERS}".strip()
+    probe = [sys.executable, "-c", "import jax.numpy as jnp; jnp.zeros(1).block_until_ready()"]
+    env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
+    if subprocess.run(probe, env=env, capture_output=True, timeout=300).returncode == 0:
+        os.environ["XLA_FLAGS"] = flags  # read when JAX starts its backend, after this import
+
+
+_compile_faster()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
