@@ -22,7 +22,9 @@ For one grasp, in the gripper frame (GCS: origin at the contact point, +z the ap
    centre touches the surface at height h₀ (h₀ = 0 when the contact point lies on the surface), and a
    pad point reaches the surface only where |h − h₀| ≤ H. Contact along a spoke ends, for the rest
    of that spoke, at the first profile sample that has no hit, leaves the band, or is a cliff: a jump
-   between neighbouring samples that one link cannot bridge, √(δ² + Δh²) > Δd (7).
+   between neighbouring samples that the hit faces' slopes do not explain by more than a link Δd
+   (7). The end is then placed between the samples: where a curved profile turns vertical, or
+   where the last hit face leaves the spoke (see `walk_spokes`).
 4. Walking. Ring k sits on the profile at the arc length it has at rest (the pad does not stretch,
    (4)), so Reg.V ends exactly at arc length r_v; radial increments are then ≥ 0 (6) and links are
    ≤ the ring step ≤ Δd (7) by construction, and the projection stays within r ≤ r_G (3). A vertex
@@ -82,6 +84,8 @@ class SurfaceProfiles:
       hits: (B, n_spokes, n_profile) bool.
       slope_min, slope_max: (B, n_spokes, n_profile) the least and greatest slope dz/dr along the
         spoke of the faces that give the hit (two where the ray meets their shared edge).
+      exits: (B, n_spokes, n_profile) the radius [m] at which the farthest of those faces leaves
+        the spoke (at most r_G), where the hit is.
       demand: (B, 3) int, the sizes the cluster, crossing and sample lists needed (the last two
         only counted as far as the earlier lists reached); see `Settings.max_*`.
       overflow: (B,) bool, a list was too short: some demand exceeds its limit.
@@ -91,6 +95,7 @@ class SurfaceProfiles:
     hits: jax.Array
     slope_min: jax.Array
     slope_max: jax.Array
+    exits: jax.Array
     demand: jax.Array
     overflow: jax.Array
 
@@ -361,11 +366,20 @@ def surface_profiles(
     slope = jnp.clip(grad_x * cos[spoke] + grad_y * sin[spoke], -_MAX_SLOPE, _MAX_SLOPE)
     lowest = hit.reshape(-1) & (z.reshape(-1) == jax.lax.stop_gradient(heights)[cell])
     winner = jnp.where(lowest, cell, b * cells)
-    slope = slope.reshape(-1)
-    # One scatter of (slope, −slope) pairs: the least and (negated) greatest at once.
-    bounds = jnp.full((b * cells, 2), _MAX_SLOPE, dtype)
-    bounds = bounds.at[winner].min(jnp.stack([slope, -slope], axis=1), mode="drop")
-    slope_min, slope_max = bounds[:, 0], -bounds[:, 1]
+    # Where each face leaves the spoke (its edges' far crossing, as the crossings' clip above).
+    ux, uy = cos[spoke], sin[spoke]
+    exit_ = jnp.full_like(z, r_g)
+    corners = [(a_x, a_y), (b_x, b_y), (c_x, c_y)]
+    for (sx, sy), (ex, ey) in zip(corners, corners[1:] + corners[:1]):
+        rate = _cross2(ex - sx, ey - sy, ux, uy)
+        bound = _cross2(ex - sx, ey - sy, sx, sy) / jnp.where(rate > 0, rate, 1.0)
+        exit_ = jnp.where(rate > 0, jnp.minimum(exit_, bound), exit_)
+    exit_ = jnp.maximum(exit_, r)
+    # One scatter of (slope, −slope, −exit) triples: least and greatest slope, farthest exit.
+    triples = jnp.stack([slope.reshape(-1), -slope.reshape(-1), -exit_.reshape(-1)], axis=1)
+    bounds = jnp.full((b * cells, 3), _MAX_SLOPE, dtype)
+    bounds = bounds.at[winner].min(triples, mode="drop")
+    slope_min, slope_max, exits = bounds[:, 0], -bounds[:, 1], -bounds[:, 2]
     shape = (b, n_spokes, n_profile)
     heights = heights.reshape(shape)
     demand = jnp.stack([n_clusters, n_crossings, n_samples], axis=1)
@@ -375,6 +389,7 @@ def surface_profiles(
         hits=heights < NO_HIT,
         slope_min=slope_min.reshape(shape),
         slope_max=slope_max.reshape(shape),
+        exits=exits.reshape(shape),
         demand=demand,
         overflow=jnp.any(demand > jnp.array(limits, jnp.int32), axis=1),
     )
@@ -412,8 +427,9 @@ def walk_spokes(
     # turns vertical: its curvature is the turn of the last two hit slopes (the hit faces' dz/dr),
     # and since the next sample missed the surface, the turn is put no further out than that
     # sample. Only a profile that visibly turns (its circle vertical within `_TURN_REACH` samples)
-    # is continued; a sharp edge, whose slope does not turn, gets nothing. The continuation is one
-    # more profile sample at the turn, reached by the circle's arc.
+    # is continued; a sharp edge, whose slope does not turn, is continued to its face's exit
+    # instead (below). The continuation is one more profile sample at the turn, reached by the
+    # circle's arc.
     n_on = jnp.sum(on_surface, axis=1)
     last = jnp.maximum(n_on - 1, 1)[:, None]
     take = lambda x, k: jnp.take_along_axis(x, k, axis=1)[:, 0]  # noqa: E731
@@ -434,9 +450,35 @@ def walk_spokes(
     turns = jax.lax.stop_gradient(turns)
     at_turn = turns[:, None] & (jnp.arange(n_profile) == n_on[:, None])
     radii = jnp.asarray(profile_radii(gripper), heights.dtype)
-    radii = jnp.where(at_turn, (radii[last[:, 0]] + extent)[:, None], radii)
+    rest = radii
+
+    # A contact that ends without a turn (at a box's edge, a step, a gap) ends where the last hit
+    # face leaves the spoke, up to δ beyond the last sample: cutting contact at the sample would
+    # end it δ/2 early on average, and q would change with δ. The profile is continued along
+    # that face to its exit (one more profile sample), where the next sample misses the surface
+    # or meets it farther from the pad; a nearer surface there may cover the face, and stays a
+    # cliff at the sample.
+    k = jnp.maximum(n_on - 1, 0)[:, None]
+    after = jnp.minimum(n_on, n_profile - 1)[:, None]
+    h_k = take(heights, k)
+    behind = ~take(hits, after) | (take(heights, after) > h_k)
+    run = jnp.minimum(take(profiles.exits, k), rest[k[:, 0]] + step) - rest[k[:, 0]]
+    h_edge = h_k + take(slopes, k) * run
+    edges = (
+        (n_on >= 1)
+        & (n_on < n_profile)
+        & ~turns
+        & behind
+        & (run > 1e-3 * step)
+        & (jnp.abs(h_edge - h0[:, 0]) <= gripper.band_height)
+    )
+    at_edge = jax.lax.stop_gradient(edges)[:, None] & (jnp.arange(n_profile) == n_on[:, None])
+
+    radii = jnp.where(at_turn, (rest[last[:, 0]] + extent)[:, None], radii)
+    radii = jnp.where(at_edge, (rest[k[:, 0]] + run)[:, None], radii)
     heights = jnp.where(at_turn, (h_last + drop)[:, None], heights)
-    on_surface = on_surface | at_turn
+    heights = jnp.where(at_edge, h_edge[:, None], heights)
+    on_surface = on_surface | at_turn | at_edge
 
     # Beyond the contact part the profile is meaningless: freeze it so lengths stay finite.
     clean = jnp.where(on_surface, heights, 0.0)
