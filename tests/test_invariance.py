@@ -150,14 +150,23 @@ def test_small_sphere_is_wrapped_to_its_silhouette(curved_meshes):
 
 @pytest.fixture(scope="module")
 def cliffs() -> dict:
-    """A 5 mm step, a free box edge, and a 4 mm gap between two boxes (tops at z = 20 mm)."""
+    """A 5 mm step, a free box edge, a 4 mm gap between two boxes (tops at z = 20 mm), and a crack:
+    the same boxes 0.2 mm apart."""
     step = trimesh.util.concatenate(
         [box((0.05, 0.1, 0.04), (-0.025, 0, 0)), box((0.05, 0.1, 0.03), (0.025, 0, -0.005))]
     )
     gap = trimesh.util.concatenate(
         [box((0.05, 0.1, 0.04), (-0.025, 0, 0)), box((0.05, 0.1, 0.04), (0.029, 0, 0))]
     )
-    return {"step": in_bucket(step), "edge": in_bucket(box()), "gap": in_bucket(gap)}
+    crack = trimesh.util.concatenate(
+        [box((0.05, 0.1, 0.04), (-0.025, 0, 0)), box((0.05, 0.1, 0.04), (0.0252, 0, 0))]
+    )
+    return {
+        "step": in_bucket(step),
+        "edge": in_bucket(box()),
+        "gap": in_bucket(gap),
+        "crack": in_bucket(crack),
+    }
 
 
 def disk_fraction(a: float, r: float = DEFAULT.pad_radius) -> float:
@@ -185,6 +194,19 @@ def test_real_cliffs_stay_cliffs(cliffs, name, center_x, line):
         )
         areas.append(share)
     assert abs(areas[0] - areas[1]) < 0.03
+
+
+def test_a_crack_is_bridged(cliffs):
+    """Boxes 0.2 mm apart are one surface to the pad (a crack of a scan): samples falling into the
+    crack do not end contact (without the rule 84% of the pad is in contact at the default step;
+    the 4 mm gap above stays a gap). The crack is measured along each spoke, where it is
+    0.2 mm / cos θ wide: the spokes within 24° of its direction see more than 0.5 mm and stop
+    there when a sample falls in, which the finer profile's samples do more often."""
+    full = run(cliffs["edge"], [(np.array([0.0, 0.0, 0.02]), DOWN)]).contact_area[0]
+    grasp = [(np.array([-0.005, 0.0, 0.02]), DOWN)]
+    for gripper, settings, least in ((DEFAULT, Settings(), 0.98), (FINE, FINE_SETTINGS, 0.94)):
+        share = run(cliffs["crack"], grasp, gripper, settings).contact_area[0] / full
+        assert share > least, (gripper.profile_step, share)
 
 
 ROLLS = np.radians(np.arange(0, 360, 30.0))

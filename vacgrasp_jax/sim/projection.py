@@ -24,7 +24,8 @@ For one grasp, in the gripper frame (GCS: origin at the contact point, +z the ap
    of that spoke, at the first profile sample that has no hit, leaves the band, or is a cliff: a jump
    between neighbouring samples that the hit faces' slopes do not explain by more than a link Δd
    (7). The end is then placed between the samples: where a curved profile turns vertical, or
-   where the last hit face leaves the spoke (see `walk_spokes`).
+   where the last hit face leaves the spoke (see `walk_spokes`). Misses across a crack of the
+   scan (hit faces less than `_CRACK` apart along the spoke) do not end contact.
 4. Walking. Ring k sits on the profile at the arc length it has at rest (the pad does not stretch,
    (4)), so Reg.V ends exactly at arc length r_v; radial increments are then ≥ 0 (6) and links are
    ≤ the ring step ≤ Δd (7) by construction, and the projection stays within r ≤ r_G (3). A vertex
@@ -72,6 +73,9 @@ _ANGLE_MARGIN = 1e-3
 _TURN_REACH = 4.0
 # Face slopes |dz/dr| are clipped here (faces seen almost edge-on; only compared, never used).
 _MAX_SLOPE = 1e4
+# A miss between two hit faces less than this far apart along the spoke [m] is a crack of the scan
+# (faces that do not quite meet, slivers seen edge-on), not a gap: the profile bridges it.
+_CRACK = 0.5e-3
 
 
 @struct.dataclass
@@ -84,8 +88,8 @@ class SurfaceProfiles:
       hits: (B, n_spokes, n_profile) bool.
       slope_min, slope_max: (B, n_spokes, n_profile) the least and greatest slope dz/dr along the
         spoke of the faces that give the hit (two where the ray meets their shared edge).
-      exits: (B, n_spokes, n_profile) the radius [m] at which the farthest of those faces leaves
-        the spoke (at most r_G), where the hit is.
+      exits, entries: (B, n_spokes, n_profile) the radius [m] at which the farthest of those
+        faces leaves the spoke (at most r_G) and the nearest enters it, where the hit is.
       demand: (B, 3) int, the sizes the cluster, crossing and sample lists needed (the last two
         only counted as far as the earlier lists reached); see `Settings.max_*`.
       overflow: (B,) bool, a list was too short: some demand exceeds its limit.
@@ -96,6 +100,7 @@ class SurfaceProfiles:
     slope_min: jax.Array
     slope_max: jax.Array
     exits: jax.Array
+    entries: jax.Array
     demand: jax.Array
     overflow: jax.Array
 
@@ -375,11 +380,18 @@ def surface_profiles(
         bound = _cross2(ex - sx, ey - sy, sx, sy) / jnp.where(rate > 0, rate, 1.0)
         exit_ = jnp.where(rate > 0, jnp.minimum(exit_, bound), exit_)
     exit_ = jnp.maximum(exit_, r)
-    # One scatter of (slope, −slope, −exit) triples: least and greatest slope, farthest exit.
-    triples = jnp.stack([slope.reshape(-1), -slope.reshape(-1), -exit_.reshape(-1)], axis=1)
-    bounds = jnp.full((b * cells, 3), _MAX_SLOPE, dtype)
-    bounds = bounds.at[winner].min(triples, mode="drop")
-    slope_min, slope_max, exits = bounds[:, 0], -bounds[:, 1], -bounds[:, 2]
+    entry = jnp.zeros_like(z)  # and where it enters it
+    for (sx, sy), (ex, ey) in zip(corners, corners[1:] + corners[:1]):
+        rate = _cross2(ex - sx, ey - sy, ux, uy)
+        bound = _cross2(ex - sx, ey - sy, sx, sy) / jnp.where(rate < 0, rate, 1.0)
+        entry = jnp.where(rate < 0, jnp.maximum(entry, bound), entry)
+    entry = jnp.minimum(entry, r)
+    # One scatter of (slope, −slope, −exit, entry): least and greatest slope, farthest exit,
+    # nearest entry (no hit: the fill, an entry and exit no surface has).
+    columns = (slope, -slope, -exit_, entry)
+    bounds = jnp.full((b * cells, 4), _MAX_SLOPE, dtype)
+    bounds = bounds.at[winner].min(jnp.stack([x.reshape(-1) for x in columns], 1), mode="drop")
+    slope_min, slope_max, exits, entries = bounds[:, 0], -bounds[:, 1], -bounds[:, 2], bounds[:, 3]
     shape = (b, n_spokes, n_profile)
     heights = heights.reshape(shape)
     demand = jnp.stack([n_clusters, n_crossings, n_samples], axis=1)
@@ -390,6 +402,7 @@ def surface_profiles(
         slope_min=slope_min.reshape(shape),
         slope_max=slope_max.reshape(shape),
         exits=exits.reshape(shape),
+        entries=entries.reshape(shape),
         demand=demand,
         overflow=jnp.any(demand > jnp.array(limits, jnp.int32), axis=1),
     )
@@ -405,6 +418,38 @@ def walk_spokes(
     """
     step = profile_spacing(gripper)
     heights, hits = profiles.heights, profiles.hits
+    slope_min, slope_max = profiles.slope_min, profiles.slope_max
+    n_profile = heights.shape[1]
+    rest = jnp.asarray(profile_radii(gripper), heights.dtype)
+    tol = gripper.link_step
+
+    # Cracks: samples that miss between two hit faces less than `_CRACK` apart along the spoke
+    # (the gap measured from face to face, not between samples, so the same at every δ), across
+    # which the profile is smooth (the cliff test below, over the gap), are bridged by the chord.
+    index = jnp.arange(n_profile)
+    prev_hit = jax.lax.cummax(jnp.where(hits, index, -1), axis=1)
+    next_hit = jax.lax.cummin(jnp.where(hits, index, n_profile), axis=1, reverse=True)
+    kb, ka = jnp.maximum(prev_hit, 0), jnp.minimum(next_hit, n_profile - 1)
+    at = lambda x, k: jnp.take_along_axis(x, k, axis=1)  # noqa: E731
+    h_b, rise, span = at(heights, kb), at(heights, ka) - at(heights, kb), rest[ka] - rest[kb]
+    lo = jnp.minimum(at(slope_min, kb), at(slope_min, ka))
+    hi = jnp.maximum(at(slope_max, kb), at(slope_max, ka))
+    crack = (
+        ~hits
+        & (prev_hit >= 0)
+        & (next_hit < n_profile)
+        & (at(profiles.entries, ka) - at(profiles.exits, kb) <= _CRACK)
+        & (rise >= span * lo - tol)
+        & (rise <= span * hi + tol)
+    )
+    crack = jax.lax.stop_gradient(crack)
+    span = jnp.where(span > 0, span, 1.0)
+    heights = jnp.where(crack, h_b + (rest - rest[kb]) / span * rise, heights)
+    hits = hits | crack
+    chord = jax.lax.stop_gradient(rise / span)
+    slope_min = jnp.where(crack, jnp.minimum(lo, chord), slope_min)
+    slope_max = jnp.where(crack, jnp.maximum(hi, chord), slope_max)
+
     h0 = heights[:, :1]
     in_band = hits & (jnp.abs(heights - h0) <= gripper.band_height)
     # A cliff is a jump the surface's slopes do not explain: on a continuous profile the rise
@@ -413,9 +458,8 @@ def walk_spokes(
     # than one link Δd (7) beyond that interval ends contact. The test does not depend on δ: as δ
     # shrinks it tends to "the profile is discontinuous by more than Δd".
     rise = jnp.diff(heights, axis=1)
-    low = step * jnp.minimum(profiles.slope_min[:, :-1], profiles.slope_min[:, 1:])
-    high = step * jnp.maximum(profiles.slope_max[:, :-1], profiles.slope_max[:, 1:])
-    tol = gripper.link_step
+    low = step * jnp.minimum(slope_min[:, :-1], slope_min[:, 1:])
+    high = step * jnp.maximum(slope_max[:, :-1], slope_max[:, 1:])
     smooth = (rise >= low - tol) & (rise <= high + tol)
     bridgeable = jnp.concatenate([jnp.ones_like(h0, bool), smooth], axis=1)
     on_surface = jnp.cumprod(in_band & bridgeable, axis=1).astype(bool)
@@ -433,7 +477,7 @@ def walk_spokes(
     n_on = jnp.sum(on_surface, axis=1)
     last = jnp.maximum(n_on - 1, 1)[:, None]
     take = lambda x, k: jnp.take_along_axis(x, k, axis=1)[:, 0]  # noqa: E731
-    slopes = 0.5 * (profiles.slope_min + profiles.slope_max)
+    slopes = 0.5 * (slope_min + slope_max)
     h_last, h_before = take(heights, last), take(heights, last - 1)
     angle = jnp.arctan(take(slopes, last))
     turn = angle - jnp.arctan(take(slopes, last - 1))
@@ -441,7 +485,6 @@ def walk_spokes(
     inv = 1.0 / jnp.where(curvature > 0, curvature, 1.0)
     rise_to_turn = 1.0 - jnp.sin(angle)
     extent = rise_to_turn * inv
-    n_profile = heights.shape[1]
     turns = (n_on >= 2) & (n_on < n_profile) & (curvature > 0) & (extent <= _TURN_REACH * step)
     extent = jnp.minimum(extent, step)
     inv = extent / jnp.maximum(rise_to_turn, 1e-6)  # the circle's radius
@@ -449,8 +492,7 @@ def walk_spokes(
     turns = turns & (jnp.abs(h_last + drop - h0[:, 0]) <= gripper.band_height)
     turns = jax.lax.stop_gradient(turns)
     at_turn = turns[:, None] & (jnp.arange(n_profile) == n_on[:, None])
-    radii = jnp.asarray(profile_radii(gripper), heights.dtype)
-    rest = radii
+    radii = rest
 
     # A contact that ends without a turn (at a box's edge, a step, a gap) ends where the last hit
     # face leaves the spoke, up to δ beyond the last sample: cutting contact at the sample would
