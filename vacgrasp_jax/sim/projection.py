@@ -184,6 +184,23 @@ def _cross2(ux, uy, vx, vy):
     return ux * vy - uy * vx
 
 
+def _clip_spoke(corners, ux, uy, length, tol=None):
+    """The part t ∈ [t_min, t_max] of each spoke segment t·u, t ∈ [0, length], inside a face
+    (`corners`, three (x, y) in GCS, clockwise): each edge (s → e) keeps cross(e − s, t·u − s) ≤ tol.
+    Returns t_min, t_max, and where an edge parallel to the spoke leaves it all outside."""
+    t_min, t_max, outside = jnp.zeros_like(ux), jnp.full_like(ux, length), False
+    for (sx, sy), (ex, ey) in zip(corners, corners[1:] + corners[:1]):
+        slope = _cross2(ex - sx, ey - sy, ux, uy)
+        level = _cross2(ex - sx, ey - sy, sx, sy)
+        if tol is not None:
+            level = level + tol
+        bound = level / jnp.where(slope == 0, 1.0, slope)
+        t_max = jnp.where(slope > 0, jnp.minimum(t_max, bound), t_max)
+        t_min = jnp.where(slope < 0, jnp.maximum(t_min, bound), t_min)
+        outside = outside | ((slope == 0) & (level < 0))
+    return t_min, t_max, outside
+
+
 def _to_gcs(centers: jax.Array, frames: jax.Array, x, y, z) -> tuple[jax.Array, ...]:
     """WCS coordinates (B, n) → GCS of each grasp (centres (B, 3), frames (B, 3, 3))."""
     x = x - centers[:, 0:1]
@@ -320,14 +337,8 @@ def surface_profiles(
     ax, ay, _, bx, by, _, cx, cy, _ = _faces_in_gcs(mesh, face_ids, *fixed)
     corners = [(ax, ay), (bx, by), (cx, cy)]
     tol = 1e-4 * jnp.abs(_cross2(bx - ax, by - ay, cx - ax, cy - ay))
-    t_min, t_max, empty = jnp.zeros_like(ux), jnp.full_like(ux, r_g), ~crossing
-    for (sx, sy), (ex, ey) in zip(corners, corners[1:] + corners[:1]):
-        slope = _cross2(ex - sx, ey - sy, ux, uy)
-        level = _cross2(ex - sx, ey - sy, sx, sy) + tol
-        bound = level / jnp.where(slope == 0, 1.0, slope)
-        t_max = jnp.where(slope > 0, jnp.minimum(t_max, bound), t_max)
-        t_min = jnp.where(slope < 0, jnp.maximum(t_min, bound), t_min)
-        empty = empty | ((slope == 0) & (level < 0))
+    t_min, t_max, outside = _clip_spoke(corners, ux, uy, r_g, tol)
+    empty = ~crossing | outside
     lo = jnp.maximum(jnp.ceil(t_min / step - 1e-3), 0).astype(jnp.int32)
     hi = jnp.minimum(jnp.floor(t_max / step + 1e-3), n_profile - 1).astype(jnp.int32)
     n_inside = jnp.where(empty, 0, jnp.maximum(hi - lo + 1, 0))
@@ -371,21 +382,10 @@ def surface_profiles(
     slope = jnp.clip(grad_x * cos[spoke] + grad_y * sin[spoke], -_MAX_SLOPE, _MAX_SLOPE)
     lowest = hit.reshape(-1) & (z.reshape(-1) == jax.lax.stop_gradient(heights)[cell])
     winner = jnp.where(lowest, cell, b * cells)
-    # Where each face leaves the spoke (its edges' far crossing, as the crossings' clip above).
-    ux, uy = cos[spoke], sin[spoke]
-    exit_ = jnp.full_like(z, r_g)
+    # Where each face enters and leaves the spoke (the crossings' clip, exact), around the sample.
     corners = [(a_x, a_y), (b_x, b_y), (c_x, c_y)]
-    for (sx, sy), (ex, ey) in zip(corners, corners[1:] + corners[:1]):
-        rate = _cross2(ex - sx, ey - sy, ux, uy)
-        bound = _cross2(ex - sx, ey - sy, sx, sy) / jnp.where(rate > 0, rate, 1.0)
-        exit_ = jnp.where(rate > 0, jnp.minimum(exit_, bound), exit_)
-    exit_ = jnp.maximum(exit_, r)
-    entry = jnp.zeros_like(z)  # and where it enters it
-    for (sx, sy), (ex, ey) in zip(corners, corners[1:] + corners[:1]):
-        rate = _cross2(ex - sx, ey - sy, ux, uy)
-        bound = _cross2(ex - sx, ey - sy, sx, sy) / jnp.where(rate < 0, rate, 1.0)
-        entry = jnp.where(rate < 0, jnp.maximum(entry, bound), entry)
-    entry = jnp.minimum(entry, r)
+    entry, exit_, _ = _clip_spoke(corners, cos[spoke], sin[spoke], r_g)
+    entry, exit_ = jnp.minimum(entry, r), jnp.maximum(exit_, r)
     # One scatter of (slope, −slope, −exit, entry): least and greatest slope, farthest exit,
     # nearest entry (no hit: the fill, an entry and exit no surface has).
     columns = (slope, -slope, -exit_, entry)
@@ -431,7 +431,9 @@ def walk_spokes(
     next_hit = jax.lax.cummin(jnp.where(hits, index, n_profile), axis=1, reverse=True)
     kb, ka = jnp.maximum(prev_hit, 0), jnp.minimum(next_hit, n_profile - 1)
     at = lambda x, k: jnp.take_along_axis(x, k, axis=1)  # noqa: E731
-    h_b, rise, span = at(heights, kb), at(heights, ka) - at(heights, kb), rest[ka] - rest[kb]
+    take = lambda x, k: at(x, k)[:, 0]  # noqa: E731
+    h_b = at(heights, kb)
+    rise, span = at(heights, ka) - h_b, rest[ka] - rest[kb]
     lo = jnp.minimum(at(slope_min, kb), at(slope_min, ka))
     hi = jnp.maximum(at(slope_max, kb), at(slope_max, ka))
     crack = (
@@ -476,7 +478,6 @@ def walk_spokes(
     # circle's arc.
     n_on = jnp.sum(on_surface, axis=1)
     last = jnp.maximum(n_on - 1, 1)[:, None]
-    take = lambda x, k: jnp.take_along_axis(x, k, axis=1)[:, 0]  # noqa: E731
     slopes = 0.5 * (slope_min + slope_max)
     h_last, h_before = take(heights, last), take(heights, last - 1)
     angle = jnp.arctan(take(slopes, last))
@@ -491,8 +492,7 @@ def walk_spokes(
     drop = jnp.cos(angle) * inv
     turns = turns & (jnp.abs(h_last + drop - h0[:, 0]) <= gripper.band_height)
     turns = jax.lax.stop_gradient(turns)
-    at_turn = turns[:, None] & (jnp.arange(n_profile) == n_on[:, None])
-    radii = rest
+    at_turn = turns[:, None] & (index == n_on[:, None])
 
     # A contact that ends without a turn (at a box's edge, a step, a gap) ends where the last hit
     # face leaves the spoke, up to δ beyond the last sample: cutting contact at the sample would
@@ -514,9 +514,9 @@ def walk_spokes(
         & (run > 1e-3 * step)
         & (jnp.abs(h_edge - h0[:, 0]) <= gripper.band_height)
     )
-    at_edge = jax.lax.stop_gradient(edges)[:, None] & (jnp.arange(n_profile) == n_on[:, None])
+    at_edge = jax.lax.stop_gradient(edges)[:, None] & (index == n_on[:, None])
 
-    radii = jnp.where(at_turn, (rest[last[:, 0]] + extent)[:, None], radii)
+    radii = jnp.where(at_turn, (rest[last[:, 0]] + extent)[:, None], rest)
     radii = jnp.where(at_edge, (rest[k[:, 0]] + run)[:, None], radii)
     heights = jnp.where(at_turn, (h_last + drop)[:, None], heights)
     heights = jnp.where(at_edge, h_edge[:, None], heights)
