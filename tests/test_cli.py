@@ -1,8 +1,8 @@
 """The `vacgrasp` command line, run in-process (JAX compiles are shared across tests), plus the
 surface grasp sampler the demo relies on.
 
-Objects are chosen from one mesh size bucket (capsule, cone: 2048 faces) so the whole file needs only
-a few compiles.
+Objects are chosen from one mesh size bucket (cube, can: 4096 faces), and the demo's batch is 32
+grasps, so the file's programs are those test_quality and test_projection compile already.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from vacgrasp_jax.world.objects import OBJECT_NAMES, make_object
 from vacgrasp_jax.world.sampling import sample_surface_grasps
 
 REPO = Path(__file__).resolve().parents[1]
-# A flat top grasp on the capsule (radius 25 mm, lying along y, base on z = 0).
-POSE = ["--center", "0", "0", "0.05", "--approach", "0", "0", "-1"]
+# A flat top grasp on the cube (side 60 mm, base on z = 0).
+POSE = ["--center", "0", "0", "0.06", "--approach", "0", "0", "-1"]
 RESULT_KEYS = {
     "q",
     "feasible",
@@ -73,42 +73,42 @@ def test_module_entry_point():
         timeout=120,
     )
     assert proc.returncode == 0, proc.stderr
-    assert "capsule" in proc.stdout
+    assert "cube" in proc.stdout
 
 
 # --- quality ---------------------------------------------------------------------------------------
 
 
 def test_quality_text_and_json(capsys):
-    code, out, _ = run(capsys, "quality", "capsule", *POSE)
+    code, out, _ = run(capsys, "quality", "cube", *POSE)
     assert code == 0
     for label in ("q ", "feasible", "pressure p", "cm²", "A_cov", "contact triangles", "overflow"):
         assert label in out
 
-    code, out, _ = run(capsys, "quality", "capsule", *POSE, "--json")
+    code, out, _ = run(capsys, "quality", "cube", *POSE, "--json")
     assert code == 0
     info = json.loads(out)
     assert RESULT_KEYS <= info.keys()
     assert 0.0 < info["q"] <= 1.0
-    # A flat-ish top contact on a 25 mm cylinder: well above the no-contact value e^-1.
+    # A flat top contact: well above the no-contact value e^-1.
     assert info["q"] > 0.5 and info["feasible"] and info["n_contact"] > 0
     assert len(info["wrench"]) == 4
 
 
 def test_quality_clarabel_matches_jax(capsys):
     pytest.importorskip("vacgrasp_jax.sim.reference")
-    code, out, err = run(capsys, "quality", "capsule", *POSE, "--solver", "clarabel", "--json")
+    code, out, err = run(capsys, "quality", "cube", *POSE, "--solver", "clarabel", "--json")
     assert code == 0, err
     reference = json.loads(out)
     assert RESULT_KEYS <= reference.keys() and reference["solver"] == "clarabel"
-    _, out, _ = run(capsys, "quality", "capsule", *POSE, "--json")
+    _, out, _ = run(capsys, "quality", "cube", *POSE, "--json")
     assert reference["q"] == pytest.approx(json.loads(out)["q"], abs=5e-3)
 
 
 @pytest.mark.slow  # ~10 s, a mesh bucket of its own; test_meshes reads files, the tests above the CLI
 def test_quality_mesh_file(capsys, tmp_path):
-    path = tmp_path / "capsule.stl"
-    make_object("capsule").export(path)
+    path = tmp_path / "cube.stl"
+    make_object("cube").export(path)
     code, out, err = run(capsys, "quality", str(path), *POSE, "--json")
     assert code == 0, err
     assert 0.5 < json.loads(out)["q"] <= 1.0
@@ -126,14 +126,14 @@ def _bad_inputs(tmp_path: Path) -> dict[str, list[str]]:
         "unreadable file": ["quality", str(garbage), *POSE],
         "folder as mesh": ["quality", str(tmp_path), *POSE],
         "unknown object": ["quality", "no_such_object", *POSE],
-        "zero approach": "quality capsule --center 0 0 0.05 --approach 0 0 0".split(),
-        "nan center": "quality capsule --center 0 nan 0.05 --approach 0 0 -1".split(),
-        "inf approach": "quality capsule --center 0 0 0.05 --approach 0 0 -inf".split(),
-        "nan roll": ["quality", "capsule", *POSE, "--roll", "nan"],
-        "two values": ["quality", "capsule", "--center", "0", "0", "--approach", "0", "0", "-1"],
+        "zero approach": "quality cube --center 0 0 0.06 --approach 0 0 0".split(),
+        "nan center": "quality cube --center 0 nan 0.06 --approach 0 0 -1".split(),
+        "inf approach": "quality cube --center 0 0 0.06 --approach 0 0 -inf".split(),
+        "nan roll": ["quality", "cube", *POSE, "--roll", "nan"],
+        "two values": ["quality", "cube", "--center", "0", "0", "--approach", "0", "0", "-1"],
         "not a number": [
             "quality",
-            "capsule",
+            "cube",
             "--center",
             "0",
             "0",
@@ -143,14 +143,14 @@ def _bad_inputs(tmp_path: Path) -> dict[str, list[str]]:
             "0",
             "-1",
         ],
-        "bad solver": ["quality", "capsule", *POSE, "--solver", "cplex"],
+        "bad solver": ["quality", "cube", *POSE, "--solver", "cplex"],
         "no command": [],
         "unknown command": ["frobnicate"],
-        "unknown demo object": ["demo", "--objects", "capsule,nope", "--out", str(tmp_path / "d")],
+        "unknown demo object": ["demo", "--objects", "cube,nope", "--out", str(tmp_path / "d")],
         "zero grasps": ["demo", "--grasps", "0", "--out", str(tmp_path / "d")],
         "unwritable demo out": ["demo", "--grasps", "2", "--out", str(a_file / "sub")],
         "demo out is a file": ["demo", "--grasps", "2", "--out", str(a_file)],
-        "unwritable show out": ["show-grasp", "capsule", *POSE, "--out", str(a_file / "g.png")],
+        "unwritable show out": ["show-grasp", "cube", *POSE, "--out", str(a_file / "g.png")],
     }
 
 
@@ -193,7 +193,7 @@ def test_help_exits_zero(capsys):
 @pytest.mark.slow  # ~7 s; the demo test writes grasp pictures by default
 def test_show_grasp_writes_png(capsys, tmp_path):
     out = tmp_path / "pictures" / "grasp.png"
-    code, _, err = run(capsys, "show-grasp", "capsule", *POSE, "--out", str(out))
+    code, _, err = run(capsys, "show-grasp", "cube", *POSE, "--out", str(out))
     assert code == 0, err
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert out.stat().st_size > 10_000
@@ -202,14 +202,14 @@ def test_show_grasp_writes_png(capsys, tmp_path):
 def test_demo_writes_results_and_pictures(capsys, tmp_path):
     out = tmp_path / "demo"
     code, stdout, err = run(
-        capsys, "demo", "--grasps", "16", "--objects", "capsule,cone", "--out", str(out)
+        capsys, "demo", "--grasps", "32", "--objects", "cube,can", "--out", str(out)
     )
     assert code == 0, err
-    assert "capsule" in stdout and "cone" in stdout and "grasps/s" in stdout
+    assert "cube" in stdout and "can" in stdout and "grasps/s" in stdout
     assert "compile" in stdout  # the header says how throughput was measured
-    assert "[2/2] cone" in err  # progress goes to stderr
+    assert "[2/2] can" in err  # progress goes to stderr
     results = json.loads((out / "results.json").read_text())
-    assert [r["name"] for r in results["objects"]] == ["capsule", "cone"]
+    assert [r["name"] for r in results["objects"]] == ["cube", "can"]
     for record in results["objects"]:
         assert 0.0 < record["mean_q"] <= record["best_q"] <= 1.0
         assert 0.0 <= record["feasible_fraction"] <= 1.0

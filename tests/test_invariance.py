@@ -2,9 +2,9 @@
 the pad's roll (under the default wrench frame), continuity in the approach, and unchanged results
 where the core's fixes should not move them.
 
-Compile budget: every mesh is padded into the 8192-face bucket and every call is one batch of 32
+Compile budget: every mesh is padded into the 4096-face bucket and every call is one batch of 32
 grasps, so the module compiles one batched program per gripper (default, 4× finer profile, the
-literal pad frame).
+literal pad frame), the default one shared with test_quality and test_projection.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from vacgrasp_jax.sim.quality import grasp_quality
 from vacgrasp_jax.types import Gripper, Settings
 from vacgrasp_jax.world.meshes import MeshWarning, mesh_from_arrays
 
-BUCKET = 8192
+BUCKET = 4096
 BATCH = 32
 DEFAULT = Gripper()
 FINE = Gripper(profile_step=DEFAULT.profile_step / 4)
@@ -54,7 +54,11 @@ def in_bucket(surface: trimesh.Trimesh):
 
 
 def sphere(radius: float) -> trimesh.Trimesh:
-    return trimesh.creation.icosphere(subdivisions=4, radius=radius)
+    """An icosphere (edges ~R/16) down to 120° from its top pole: every face a pad here can see
+    (the grasps tilt by at most 20°, the silhouette lies at most 110° from the pole), in the bucket."""
+    whole = trimesh.creation.icosphere(subdivisions=4, radius=radius)
+    keep = np.all(whole.vertices[whole.faces][:, :, 2] >= -0.5 * radius - 1e-12, axis=1)
+    return trimesh.Trimesh(whole.vertices, whole.faces[keep], process=False)
 
 
 def cylinder(radius: float) -> trimesh.Trimesh:

@@ -25,7 +25,7 @@ from vacgrasp_jax.world.objects import default_objects
 GRIPPER = Gripper()
 SETTINGS = Settings()
 LAYOUT = pad_layout(GRIPPER)
-BATCH = 64  # one batch shape for every batched call
+BATCH = 32  # one batch shape for every batched call (test_projection's too: one compile)
 BUCKET = 4096  # one face bucket for every mesh
 DOWN = np.array([0.0, 0.0, -1.0])  # approach from above: the inward normal of a face facing +z
 
@@ -331,7 +331,7 @@ def eight_grasps(spheres) -> tuple:
 
 def test_batched_equals_loop(eight_grasps):
     mesh, centers, approaches = eight_grasps
-    # Eight grasps in the shared 64-grasp batch shape (a batch of 8 would be one more compile).
+    # Eight grasps in the shared batch shape (a batch of 8 would be one more compile).
     batched = run_batch(mesh, list(zip(centers, approaches, strict=True)))
     assert batched.q.shape == (8,)
     assert not batched.overflow.any()
@@ -402,14 +402,25 @@ def test_input_shapes(box):
 # Gradients.
 
 
+# Without the overflow fallback, which a traced call otherwise compiles into the program (twice
+# the compile); these grasps fit the default lists, as `value_and_grads` checks.
+GRAD_SETTINGS = Settings(fallback_factor=1)
+
+
 @jax.jit
+def _value_and_grads(mesh, center, approach):
+    def quality(c, d):
+        result = grasp_quality(mesh, c, d, GRIPPER, settings=GRAD_SETTINGS)
+        return result.q, result.overflow
+
+    return jax.value_and_grad(quality, argnums=(0, 1), has_aux=True)(center, approach)
+
+
 def value_and_grads(mesh, center, approach):
     """q and ∂q/∂(center, approach) of one grasp (one compile per mesh bucket and dtype)."""
-
-    def quality(c, d):
-        return grasp_quality(mesh, c, d, GRIPPER, settings=SETTINGS).q
-
-    return jax.value_and_grad(quality, argnums=(0, 1))(center, approach)
+    (q, overflow), grads = _value_and_grads(mesh, center, approach)
+    assert not overflow, "a gradient test's grasp overflowed the lists"
+    return q, grads
 
 
 @pytest.mark.slow  # ~15 s of its own compiles; keeps the default suite under 5 minutes
