@@ -137,7 +137,7 @@ def test_quality_converges_in_the_profile_step(curved_meshes, kind, radius):
     assert np.all(coarse.n_contact > 0)
     # Measured shortfall: on the 10 mm cylinder the spokes oblique to its axis see an ellipse whose
     # curvature grows towards the silhouette, which the circle continuation underestimates from
-    # the samples before it (|Δq| 0.016 there); every other case is within 0.01.
+    # the samples before it (|Δq| 0.015 there); every other case is within 0.01.
     tol = 0.02 if (kind, radius) == ("cylinder", 0.010) else 0.01
     np.testing.assert_allclose(coarse.q, fine.q, atol=tol, err_msg=f"{kind} r={radius}")
 

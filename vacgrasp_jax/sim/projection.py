@@ -474,12 +474,16 @@ def walk_spokes(
     # and since the next sample missed the surface, the turn is put no further out than that
     # sample. Only a profile that visibly turns (its circle vertical within `_TURN_REACH` samples)
     # is continued; a sharp edge, whose slope does not turn, is continued to its face's exit
-    # instead (below). The continuation is one more profile sample at the turn, reached by the
-    # circle's arc.
+    # instead (below). The continuation is one more profile sample at the turn, reached along the
+    # last hit face and then the circle's arc.
     n_on = jnp.sum(on_surface, axis=1)
     last = jnp.maximum(n_on - 1, 1)[:, None]
     slopes = 0.5 * (slope_min + slope_max)
     h_last, h_before = take(heights, last), take(heights, last - 1)
+    # The last hit face goes on, straight, to where it leaves the spoke (at most δ on), and the
+    # circle starts there, tangent to it: on a faceted scan a steep last facet can rise several
+    # millimetres within δ, which a circle from the sample itself would miss.
+    straight = jnp.clip(take(profiles.exits, last) - rest[last[:, 0]], 0.0, step)
     angle = jnp.arctan(take(slopes, last))
     turn = angle - jnp.arctan(take(slopes, last - 1))
     curvature = turn / jnp.sqrt(step**2 + (h_last - h_before) ** 2)
@@ -487,12 +491,13 @@ def walk_spokes(
     rise_to_turn = 1.0 - jnp.sin(angle)
     extent = rise_to_turn * inv
     turns = (n_on >= 2) & (n_on < n_profile) & (curvature > 0) & (extent <= _TURN_REACH * step)
-    extent = jnp.minimum(extent, step)
+    extent = jnp.minimum(extent, step - straight)
     inv = extent / jnp.maximum(rise_to_turn, 1e-6)  # the circle's radius
-    drop = jnp.cos(angle) * inv
+    drop = take(slopes, last) * straight + jnp.cos(angle) * inv
     turns = turns & (jnp.abs(h_last + drop - h0[:, 0]) <= gripper.band_height)
     turns = jax.lax.stop_gradient(turns)
     at_turn = turns[:, None] & (index == n_on[:, None])
+    turn_arc = straight * jnp.sqrt(1.0 + take(slopes, last) ** 2) + (0.5 * math.pi - angle) * inv
 
     # A contact that ends without a turn (at a box's edge, a step, a gap) ends where the last hit
     # face leaves the spoke, up to δ beyond the last sample: cutting contact at the sample would
@@ -516,7 +521,7 @@ def walk_spokes(
     )
     at_edge = jax.lax.stop_gradient(edges)[:, None] & (index == n_on[:, None])
 
-    radii = jnp.where(at_turn, (rest[last[:, 0]] + extent)[:, None], rest)
+    radii = jnp.where(at_turn, (rest[last[:, 0]] + straight + extent)[:, None], rest)
     radii = jnp.where(at_edge, (rest[k[:, 0]] + run)[:, None], radii)
     heights = jnp.where(at_turn, (h_last + drop)[:, None], heights)
     heights = jnp.where(at_edge, h_edge[:, None], heights)
@@ -527,7 +532,7 @@ def walk_spokes(
     clean_rise = jnp.where(on_surface[:, 1:], jnp.diff(clean, axis=1), 0.0)
     segment = jnp.sqrt(jnp.diff(radii, axis=1) ** 2 + clean_rise**2)
     # The turn's segment is the circle's arc, not its chord.
-    segment = jnp.where(at_turn[:, 1:], ((0.5 * math.pi - angle) * inv)[:, None], segment)
+    segment = jnp.where(at_turn[:, 1:], turn_arc[:, None], segment)
     arc = jnp.concatenate([jnp.zeros_like(h0), jnp.cumsum(segment, axis=1)], axis=1)
     reach = jnp.where(on_surface[:, 0], jnp.max(jnp.where(on_surface, arc, 0.0), axis=1), -1.0)
 
