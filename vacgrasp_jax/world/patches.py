@@ -72,6 +72,15 @@ def empty_patch(gripper: Gripper = Gripper()) -> np.ndarray:
     return np.stack([x, y, z]).astype(np.float32)
 
 
+def _in_gcs(points, centers, frames) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """GCS x, y, z (B, n) of a cloud (n, 3), or one cloud per grasp (B, n, 3), for grasps `centers`
+    (B, 3), `frames` (B, 3, 3): frame (p − c), written per coordinate (as a matrix product or an
+    einsum it was slower on CPU)."""
+    d = [points[..., k] - centers[:, k : k + 1] for k in range(3)]  # (B, n) each
+    f = frames[:, :, :, None]
+    return tuple(d[0] * f[:, i, 0] + d[1] * f[:, i, 1] + d[2] * f[:, i, 2] for i in range(3))
+
+
 def _binned(points, valid, centers, frames, gripper) -> jax.Array:
     """Patches (B, 3, 24, 24) of grasps `centers` (B, 3), `frames` (B, 3, 3) on one cloud
     `points` (n, 3) shared by all, or one cloud per grasp (B, n, 3), with `valid` to match.
@@ -85,10 +94,7 @@ def _binned(points, valid, centers, frames, gripper) -> jax.Array:
     frames = jnp.asarray(frames, jnp.float32)
     centers = jnp.asarray(centers, jnp.float32)
     b = centers.shape[0]
-    # GCS coordinates frame (p − c), written per coordinate (as a matrix product it was slower).
-    d = [points[..., k] - centers[:, k : k + 1] for k in range(3)]  # (B, n) each
-    f = frames[:, :, :, None]
-    x, y, z = (d[0] * f[:, i, 0] + d[1] * f[:, i, 1] + d[2] * f[:, i, 2] for i in range(3))
+    x, y, z = _in_gcs(points, centers, frames)
     inside = valid & (jnp.abs(x) <= r) & (jnp.abs(y) <= r) & (z <= h)
     scale = PATCH_SIZE / (2.0 * r)
     col = jnp.clip(jnp.floor((x + r) * scale), 0, PATCH_SIZE - 1).astype(jnp.int32)
@@ -175,20 +181,18 @@ def soft_patches_from_points(
     n_cells = PATCH_SIZE * PATCH_SIZE
     points, frames, centers = jnp.asarray(points), jnp.asarray(frames), jnp.asarray(centers)
     b = centers.shape[0]
-    d = points - centers[:, None, :]  # (B, n, 3) from one cloud (n, 3) or one per grasp
-    local = jnp.einsum("bij,bnj->bni", frames, d)  # (B, n, 3) GCS
-    x, y, z = local[..., 0], local[..., 1], local[..., 2]
+    x, y, z = _in_gcs(points, centers, frames)
     # The band's far edge fades over `_BAND_FADE` (a point that crosses it moves the patch
     # smoothly); the hard binning's edge is sharp.
     fade = jnp.clip((h + _BAND_FADE - z) / _BAND_FADE, 0.0, 1.0)
-    use = valid & (z <= h + _BAND_FADE) & jnp.all(jnp.isfinite(local), axis=-1)
+    use = valid & (z <= h + _BAND_FADE) & jnp.isfinite(x) & jnp.isfinite(y) & jnp.isfinite(z)
     scale = PATCH_SIZE / (2.0 * r)
     u, v = (x + r) * scale - 0.5, (y + r) * scale - 0.5  # cell-centre coordinates
     u0, v0 = jnp.floor(u), jnp.floor(v)
     tu, tv = u - u0, v - v0
     values = jnp.stack([x, y, jnp.maximum(z, -h), jnp.ones_like(x)], axis=-1)
     first = n_cells * jnp.arange(b, dtype=jnp.int32)[:, None]
-    sums = jnp.zeros((b * n_cells + 1, 4), local.dtype)
+    sums = jnp.zeros((b * n_cells + 1, 4), x.dtype)
     for du, dv in ((0, 0), (1, 0), (0, 1), (1, 1)):
         col, row = u0 + du, v0 + dv
         weight = (tu if du else 1.0 - tu) * (tv if dv else 1.0 - tv) * fade
