@@ -2,6 +2,7 @@
 
     python benchmarks/bench_quality.py [--meshes DIR] [--objects N] [--grasps B] [--repeats K]
                                        [--baseline REV] [--reference-grasps R] [--no-embree]
+                                       [--cpu-devices D]
     python benchmarks/bench_quality.py --stages [MESH] [--grasps B] [--repeats K]
 
     e.g. python benchmarks/bench_quality.py --objects 2 --grasps 256 --reference-grasps 0
@@ -32,9 +33,11 @@ c − H d + r (cos θ x + sin θ y), with θ in `pad_layout(Gripper()).spoke_ang
 `RayMeshIntersector.intersects_first` call per mesh (first hit only); the BVH is built and the call
 made once before timing, and the rays are built outside the timed region. Embree reports the first
 face at any distance, the kernel only faces turned towards the ray within |z| <= H: the same rays.
-Embree's query runs on one thread while XLA uses every core, and `intersects_first` wraps it in
-NumPy copies and normalisation that cost about as much again: the summary adds the query alone
-(`scene.run`) and the cores each column kept busy (process CPU time / wall time).
+With `--cpu-devices D` both workers see the CPU as D JAX devices (`vacgrasp_jax.devices`); the new
+`grasp_quality` splits each batch across them, the old one runs on the first alone.
+`intersects_first` wraps Embree's query in NumPy copies and normalisation that cost about as much
+again: the summary adds the query alone (`scene.run`) and the cores each column kept busy
+(process CPU time / wall time).
 
 Columns: faces (valid faces), old / new / embree g/s, new/old, new/embree; ovf1 new: grasps whose
 first pass overflowed the candidate lists (read as `grasp_quality(..., settings=Settings(
@@ -160,7 +163,12 @@ def serve(root: str) -> None:
         return
     replies.write(
         json.dumps(
-            {"file": str(where), "jax": jax.__version__, "device": jax.devices()[0].platform}
+            {
+                "file": str(where),
+                "jax": jax.__version__,
+                "device": jax.devices()[0].platform,
+                "devices": len(jax.local_devices()),
+            }
         )
         + "\n"
     )
@@ -185,10 +193,13 @@ class WorkerError(RuntimeError):
 class Worker:
     """A worker process running the `vacgrasp_jax` under `root`."""
 
-    def __init__(self, label: str, root: Path):
+    def __init__(self, label: str, root: Path, cpu_devices: int = 1):
         self.label = label
         paths = [str(root)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(paths))
+        if cpu_devices > 1:  # the CPU as that many JAX devices (`vacgrasp_jax.devices`)
+            flags = env.get("XLA_FLAGS", "")
+            env["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={cpu_devices}"
         self.proc = subprocess.Popen(
             [sys.executable, str(Path(__file__).resolve()), "--worker", str(root)],
             stdin=subprocess.PIPE,
@@ -405,7 +416,8 @@ def compare(args) -> None:
     with tempfile.TemporaryDirectory(prefix="bench_quality_") as tmp:
         tmp = Path(tmp)
         commit = extract_revision(args.baseline, tmp)
-        workers = {"old": Worker("old", tmp / "tree"), "new": Worker("new", ROOT)}
+        k = args.cpu_devices
+        workers = {"old": Worker("old", tmp / "tree", k), "new": Worker("new", ROOT, k)}
         try:
             hello = {label: w.ready() for label, w in workers.items()}
             _print_header(args, names, commit, hello, embree_version)
@@ -467,8 +479,9 @@ def _print_header(args, names, commit, hello, embree_version) -> None:
     head = _git("rev-parse", "--short", "HEAD")
     new, old = hello["new"], hello["old"]
     print(
-        f"jax {new['jax']} on {new['device']}, {len(names)} meshes, {args.grasps} grasps each "
-        f"(approach within {CONE_DEGREES:g}° of the inward normal), median of {args.repeats} runs"
+        f"jax {new['jax']} on {new['device']} ({new.get('devices', 1)} device(s) in each worker), "
+        f"{len(names)} meshes, {args.grasps} grasps each (approach within {CONE_DEGREES:g}° of "
+        f"the inward normal), median of {args.repeats} runs"
     )
     print(f"old: {args.baseline} = {commit[:12]}, vacgrasp_jax from {Path(old['file']).parent}")
     print(
@@ -738,6 +751,13 @@ def main() -> None:
     )
     parser.add_argument("--no-embree", action="store_true", help="leave the Embree column out")
     parser.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=1,
+        help="present the CPU to both workers as this many JAX devices (default 1; the new "
+        "kernel spreads batches across them, see vacgrasp_jax.devices)",
+    )
+    parser.add_argument(
         "--stages",
         nargs="?",
         const="",
@@ -749,8 +769,8 @@ def main() -> None:
     args = parser.parse_args()
     if args.worker:
         return serve(args.worker)
-    if args.grasps < 1 or args.repeats < 1 or args.reference_grasps < 0:
-        parser.error("--grasps and --repeats must be >= 1, --reference-grasps >= 0")
+    if args.grasps < 1 or args.repeats < 1 or args.reference_grasps < 0 or args.cpu_devices < 1:
+        parser.error("--grasps, --repeats and --cpu-devices must be >= 1, --reference-grasps >= 0")
     sys.path.insert(0, str(ROOT))  # the working tree's vacgrasp_jax, whatever is installed
     if args.stages is not None:
         stages(args)

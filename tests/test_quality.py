@@ -7,6 +7,7 @@ x64 gradient check), shared with the other test modules that use the same `Gripp
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 
@@ -17,7 +18,7 @@ import pytest
 import trimesh
 
 from vacgrasp_jax.sim.pad import pad_layout
-from vacgrasp_jax.sim.quality import grasp_details, grasp_quality
+from vacgrasp_jax.sim.quality import _batch_jit, grasp_details, grasp_quality, spread
 from vacgrasp_jax.types import Gripper, Settings
 from vacgrasp_jax.world.meshes import MeshWarning, mesh_from_arrays
 from vacgrasp_jax.world.objects import default_objects
@@ -360,6 +361,32 @@ def test_jit_equals_no_jit(eight_grasps):
     assert eager.n_contact == jitted.n_contact
     np.testing.assert_allclose(eager.pressure, jitted.pressure, atol=1e-5)
     np.testing.assert_allclose(eager.q, jitted.q, atol=1e-4)
+
+
+def test_spread_parts_are_the_one_device_results(box):
+    """`spread` over two devices (here the one device twice: the split, the placement and the
+    gathering, in the shared 32-grasp program) gives the unsplit batch's results, bit for bit."""
+    rng = np.random.default_rng(3)
+    centers = BOX_TOP + np.column_stack(
+        [rng.uniform(-0.04, 0.04, (2 * BATCH, 2)), np.zeros(2 * BATCH)]
+    )
+    approaches = np.stack([tilted(t, a) for t, a in rng.uniform((0, 0), (25, 6.3), (2 * BATCH, 2))])
+    grasps = tuple(jnp.asarray(x, jnp.float32) for x in (centers, approaches, np.zeros(2 * BATCH)))
+    settings = dataclasses.replace(SETTINGS.for_mesh(box), fallback_factor=1)
+
+    def kernel(mesh, c, a, r, settings, fallback):
+        return _batch_jit(mesh, c, a, r, GRIPPER, settings, fallback)
+
+    device = jax.local_devices()[0]
+    both = spread(kernel, [device, device])(box, *grasps, settings, False)
+    halves = [
+        kernel(box, *(x[i * BATCH : (i + 1) * BATCH] for x in grasps), settings, False)
+        for i in (0, 1)
+    ]
+    for field in ("q", "feasible", "pressure", "n_contact", "wrench", "overflow"):
+        expected = np.concatenate([np.asarray(getattr(h, field)) for h in halves])
+        np.testing.assert_array_equal(np.asarray(getattr(both, field)), expected, err_msg=field)
+    assert len(set(np.asarray(both.q).round(4))) > 10  # the grasps differ
 
 
 def test_input_shapes(box):

@@ -10,6 +10,7 @@ from vacgrasp_jax.data.config import (
 )
 from vacgrasp_jax.data.dataset import DatasetError, DatasetWriter, open_dataset
 from vacgrasp_jax.data.synthesis import synthesize
+from vacgrasp_jax.devices import use_cpu_cores
 from vacgrasp_jax.grasping.dexnet import DexNet3Config, DexNet3Result, dexnet3_quality
 from vacgrasp_jax.grasping.judge import (
     JudgeConfig,
@@ -212,4 +213,5 @@ __all__ = [
     "synthesize",
     "to_trimesh",
     "train",
+    "use_cpu_cores",
 ]

@@ -15,6 +15,10 @@ from vacgrasp_jax.sim.qp import QPSolution, elastic_value, quality_from_value, s
 from vacgrasp_jax.sim.wrench import GraspMatrix, grasp_matrix
 from vacgrasp_jax.types import GraspResult, Gripper, Mesh, PadContact, Settings
 
+# Grasps that overflow are redone in chunks of this many (usually one or two overflow, and a grasp
+# at the fallback's limits costs about five at the first pass's: a chunk of 32 cost 150).
+REDO_CHUNK = 8
+
 # A grasp is feasible when its optimal weights violate the wrench limits by at most this much
 # (normalised force: a fraction of the vacuum force on the whole pad at p = 1).
 FEASIBILITY_TOL = 1e-4
@@ -61,7 +65,7 @@ def _tracing(*trees) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(trees))
 
 
-def with_fallback(kernel, mesh, grasps, settings, overflow=lambda r: r.overflow):
+def with_fallback(kernel, mesh, grasps, settings, overflow=lambda r: r.overflow, first=None):
     """`kernel(mesh, *grasps, settings, fallback)` with the overflow fallback on the host.
 
     The kernel runs at the limits of `settings` without a fallback of its own; the grasps that
@@ -70,16 +74,21 @@ def with_fallback(kernel, mesh, grasps, settings, overflow=lambda r: r.overflow)
     compiles only when some grasp needs it. Under tracing (the caller's `jit`, `grad`, …) the
     fallback stays inside the program instead. Programs without a fallback do not depend on
     `fallback_factor`, so they get it as 1: settings that differ only there share a compile.
+    `first`, a kernel of the same signature, runs the first pass instead (e.g. `spread`).
     """
     settings = settings.for_mesh(mesh)
     if _tracing(mesh, grasps):
         return kernel(mesh, *grasps, settings, True)
-    result = kernel(mesh, *grasps, dataclasses.replace(settings, fallback_factor=1), False)
+    result = (first or kernel)(
+        mesh, *grasps, dataclasses.replace(settings, fallback_factor=1), False
+    )
     redo = np.flatnonzero(np.asarray(overflow(result)))
     if len(redo) and settings.fallback_factor > 1:
-        size = _bucket(len(redo), settings.batch_size)
+        larger = settings.fallback()
+        larger = dataclasses.replace(larger, batch_size=min(REDO_CHUNK, larger.batch_size))
+        size = _bucket(len(redo), larger.batch_size)
         picked = np.pad(redo, (0, size - len(redo)), mode="edge")
-        again = kernel(mesh, *(x[picked] for x in grasps), settings.fallback(), False)
+        again = kernel(mesh, *(x[picked] for x in grasps), larger, False)
         result = jax.tree.map(lambda x, y: x.at[redo].set(y[: len(redo)]), result, again)
     return result
 
@@ -101,6 +110,37 @@ def batch_quality(
 
 
 _batch_jit = jax.jit(batch_quality, static_argnames=("gripper", "settings", "fallback"))
+
+
+def spread(kernel, devices):
+    """`kernel(mesh, *grasps, settings, fallback)` with the grasps split evenly across `devices`
+    (their count must divide the batch), one part each, all dispatched before any is awaited, and
+    the results gathered on the first device. Each part is the one-device program on its device:
+    the results are those of one device, bit for bit."""
+
+    def run(mesh, *args):
+        *grasps, settings, fallback = args
+        part = grasps[0].shape[0] // len(devices)
+        # Every part placed before any kernel is dispatched: a slice queued on the first device
+        # behind its kernel would hold the second device's copy back until that kernel is done.
+        parts = [
+            jax.device_put((mesh, *(x[i * part : (i + 1) * part] for x in grasps)), device)
+            for i, device in enumerate(devices)
+        ]
+        outs = [kernel(*inputs, settings, fallback) for inputs in parts]
+        home = devices[0]
+        return jax.tree.map(
+            lambda *parts: jnp.concatenate([jax.device_put(x, home) for x in parts]), *outs
+        )
+
+    return run
+
+
+def _devices_for(n: int, chunk: int) -> list:
+    """The devices a batch of `n` grasps is spread over: every local device when the batch holds
+    at least one chunk per device (`devices`), else the default one alone."""
+    devices = jax.local_devices()
+    return devices if len(devices) > 1 and n >= len(devices) * chunk else devices[:1]
 
 
 def _bucket(n: int, chunk: int) -> int:
@@ -172,12 +212,20 @@ def grasp_quality(
     Returns:
       GraspResult, with a leading (B,) axis on every field for batched input. Differentiable with
       respect to `center`, `approach` and `roll`.
+
+    A batch of at least one `settings.batch_size` chunk per local device is split across the
+    devices, which run at once (on a CPU presented as several devices, `devices.use_cpu_cores`,
+    the cores share the work); the results are the same bits as on one device.
     """
     batched, center, approach, roll = _as_batch(center, approach, roll)
     if not batched:
         center, approach, roll = center[None], approach[None], roll[None]
     n = center.shape[0]
-    size = _bucket(n, settings.batch_size) if n > settings.batch_size else n
+    chunk = settings.batch_size
+    size = _bucket(n, chunk) if n > chunk else n
+    devices = _devices_for(size, chunk)
+    if len(devices) > 1:  # one part of whole chunks per device
+        size = -(-size // (len(devices) * chunk)) * len(devices) * chunk
     pad = ((0, size - n), (0, 0))
     grasps = (
         jnp.pad(center, pad, mode="edge"),
@@ -188,7 +236,8 @@ def grasp_quality(
     def kernel(mesh, centers, approaches, rolls, settings, fallback):
         return _batch_jit(mesh, centers, approaches, rolls, gripper, settings, fallback)
 
-    result = with_fallback(kernel, mesh, grasps, settings)
+    first = spread(kernel, devices) if len(devices) > 1 else None
+    result = with_fallback(kernel, mesh, grasps, settings, first=first)
     return jax.tree.map(lambda x: x[:n] if batched else x[0], result)
 
 
