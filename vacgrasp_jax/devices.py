@@ -1,7 +1,8 @@
 """CPU cores as JAX devices, so that batched quality uses more than one of them.
 
-XLA runs one program on a CPU mostly on one core: the quality kernel keeps 1.3–1.6 cores of a
-2-core machine busy. XLA can present the CPU as several devices instead
+XLA does not spread one program evenly over a CPU's cores: the quality kernel kept 1.25–1.85 cores
+of a 2-core machine busy, the less the busier the machine. XLA can present the CPU as several
+devices instead
 (`--xla_force_host_platform_device_count`); `grasp_quality` then splits large batches across them,
 one part per device, and they run at once. Each part is the one-device program, so results are
 the same bits whatever the device count, but each device compiles its own copy of it (the

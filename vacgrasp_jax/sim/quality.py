@@ -223,7 +223,9 @@ def grasp_quality(
     n = center.shape[0]
     chunk = settings.batch_size
     size = _bucket(n, chunk) if n > chunk else n
-    devices = _devices_for(size, chunk)
+    # Under the caller's tracing there is one program on one device: nothing to spread.
+    traced = _tracing(mesh, (center, approach, roll))
+    devices = jax.local_devices()[:1] if traced else _devices_for(size, chunk)
     if len(devices) > 1:  # one part of whole chunks per device
         size = -(-size // (len(devices) * chunk)) * len(devices) * chunk
     pad = ((0, size - n), (0, 0))
