@@ -51,6 +51,17 @@ def frame_from_approach(approach: jax.Array, roll: jax.Array | float = 0.0) -> j
     return jnp.stack([c * x + s * y, -s * x + c * y, z])
 
 
+def to_grasp_frames(centers: jax.Array, frames: jax.Array, x, y, z) -> tuple[jax.Array, ...]:
+    """WCS coordinates x, y, z ((n,) shared by every grasp, or (B, n)) → the GCS coordinates
+    (B, n) of each grasp (centres (B, 3), frames (B, 3, 3), rows the GCS axes): frame (p − c),
+    written out per coordinate (as (n, 3) × (3, 3) products or an einsum it was slower on CPU)."""
+    x = x - centers[:, 0:1]
+    y = y - centers[:, 1:2]
+    z = z - centers[:, 2:3]
+    f = frames[:, :, :, None]
+    return tuple(f[:, i, 0] * x + f[:, i, 1] * y + f[:, i, 2] * z for i in range(3))
+
+
 def vertical_ray_heights(
     points_xy: jax.Array, triangles: jax.Array, valid: jax.Array, z_min: float, z_max: float
 ) -> tuple[jax.Array, jax.Array]:

@@ -52,7 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from vacgrasp_jax.geometry import NO_HIT, frame_from_approach
+from vacgrasp_jax.geometry import NO_HIT, frame_from_approach, to_grasp_frames
 from vacgrasp_jax.sim.pad import pad_layout, profile_radii, profile_spacing, ring_arcs
 from vacgrasp_jax.types import Gripper, Mesh, PadContact, Settings
 from vacgrasp_jax.world.meshes import CLUSTER_SIZE
@@ -201,22 +201,13 @@ def _clip_spoke(corners, ux, uy, length, tol=None):
     return t_min, t_max, outside
 
 
-def _to_gcs(centers: jax.Array, frames: jax.Array, x, y, z) -> tuple[jax.Array, ...]:
-    """WCS coordinates (B, n) → GCS of each grasp (centres (B, 3), frames (B, 3, 3))."""
-    x = x - centers[:, 0:1]
-    y = y - centers[:, 1:2]
-    z = z - centers[:, 2:3]
-    f = frames[:, :, :, None]
-    return tuple(f[:, i, 0] * x + f[:, i, 1] * y + f[:, i, 2] * z for i in range(3))
-
-
 def _faces_in_gcs(mesh: Mesh, ids: jax.Array, centers: jax.Array, frames: jax.Array):
     """The nine GCS vertex coordinates (a_x, a_y, a_z, b_x, …, c_z), each (B, k), of faces
     `ids` (B, k): gathered from the mesh itself, then moved."""
     rows = mesh.triangles.reshape(-1, 9)[ids]
     coords = ()
     for v in range(3):
-        coords += _to_gcs(centers, frames, *(rows[..., 3 * v + i] for i in range(3)))
+        coords += to_grasp_frames(centers, frames, *(rows[..., 3 * v + i] for i in range(3)))
     return coords
 
 
@@ -227,7 +218,7 @@ def _clusters_in_gcs(mesh: Mesh, clusters: jax.Array, centers: jax.Array, frames
     rows = mesh.triangles.reshape(-1, CLUSTER_SIZE * 9)[clusters].reshape(b, k * CLUSTER_SIZE, 9)
     coords = ()
     for v in range(3):
-        coords += _to_gcs(centers, frames, *(rows[..., 3 * v + i] for i in range(3)))
+        coords += to_grasp_frames(centers, frames, *(rows[..., 3 * v + i] for i in range(3)))
     return coords
 
 
@@ -243,7 +234,7 @@ def cull_faces(
     spheres = jnp.broadcast_to(
         mesh.cluster_centers.T[:, None], (3, centers.shape[0], len(mesh.cluster_radii))
     )
-    x, y, z = _to_gcs(centers, frames, *spheres)
+    x, y, z = to_grasp_frames(centers, frames, *spheres)
     radii = mesh.cluster_radii
     near = (
         (radii >= 0)
@@ -477,14 +468,20 @@ def walk_spokes(
     # instead (below). The continuation is one more profile sample at the turn, reached along the
     # last hit face and then the circle's arc.
     n_on = jnp.sum(on_surface, axis=1)
-    last = jnp.maximum(n_on - 1, 1)[:, None]
     slopes = 0.5 * (slope_min + slope_max)
+    # The last sample in contact, k, and how far its hit face goes on along the spoke, at most δ:
+    # both continuations below start along that face.
+    k = jnp.maximum(n_on - 1, 0)[:, None]
+    run = jnp.minimum(take(profiles.exits, k), rest[k[:, 0]] + step) - rest[k[:, 0]]
+    # A turn needs two samples in contact (then `last` is k).
+    last = jnp.maximum(n_on - 1, 1)[:, None]
     h_last, h_before = take(heights, last), take(heights, last - 1)
-    # The last hit face goes on, straight, to where it leaves the spoke (at most δ on), and the
-    # circle starts there, tangent to it: on a faceted scan a steep last facet can rise several
-    # millimetres within δ, which a circle from the sample itself would miss.
-    straight = jnp.clip(take(profiles.exits, last) - rest[last[:, 0]], 0.0, step)
-    angle = jnp.arctan(take(slopes, last))
+    slope_last = take(slopes, last)
+    # The last hit face goes on, straight, to where it leaves the spoke, and the circle starts
+    # there, tangent to it: on a faceted scan a steep last facet can rise several millimetres
+    # within δ, which a circle from the sample itself would miss.
+    straight = jnp.maximum(run, 0.0)
+    angle = jnp.arctan(slope_last)
     turn = angle - jnp.arctan(take(slopes, last - 1))
     curvature = turn / jnp.sqrt(step**2 + (h_last - h_before) ** 2)
     inv = 1.0 / jnp.where(curvature > 0, curvature, 1.0)
@@ -493,11 +490,11 @@ def walk_spokes(
     turns = (n_on >= 2) & (n_on < n_profile) & (curvature > 0) & (extent <= _TURN_REACH * step)
     extent = jnp.minimum(extent, step - straight)
     inv = extent / jnp.maximum(rise_to_turn, 1e-6)  # the circle's radius
-    drop = take(slopes, last) * straight + jnp.cos(angle) * inv
+    drop = slope_last * straight + jnp.cos(angle) * inv
     turns = turns & (jnp.abs(h_last + drop - h0[:, 0]) <= gripper.band_height)
     turns = jax.lax.stop_gradient(turns)
     at_turn = turns[:, None] & (index == n_on[:, None])
-    turn_arc = straight * jnp.sqrt(1.0 + take(slopes, last) ** 2) + (0.5 * math.pi - angle) * inv
+    turn_arc = straight * jnp.sqrt(1.0 + slope_last**2) + (0.5 * math.pi - angle) * inv
 
     # A contact that ends without a turn (at a box's edge, a step, a gap) ends where the last hit
     # face leaves the spoke, up to δ beyond the last sample: cutting contact at the sample would
@@ -505,11 +502,9 @@ def walk_spokes(
     # that face to its exit (one more profile sample), where the next sample misses the surface
     # or meets it farther from the pad; a nearer surface there may cover the face, and stays a
     # cliff at the sample.
-    k = jnp.maximum(n_on - 1, 0)[:, None]
     after = jnp.minimum(n_on, n_profile - 1)[:, None]
     h_k = take(heights, k)
     behind = ~take(hits, after) | (take(heights, after) > h_k)
-    run = jnp.minimum(take(profiles.exits, k), rest[k[:, 0]] + step) - rest[k[:, 0]]
     h_edge = h_k + take(slopes, k) * run
     edges = (
         (n_on >= 1)

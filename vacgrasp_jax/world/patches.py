@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vacgrasp_jax.geometry import to_grasp_frames
 from vacgrasp_jax.types import Gripper
 
 __all__ = [
@@ -72,15 +73,6 @@ def empty_patch(gripper: Gripper = Gripper()) -> np.ndarray:
     return np.stack([x, y, z]).astype(np.float32)
 
 
-def _in_gcs(points, centers, frames) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """GCS x, y, z (B, n) of a cloud (n, 3), or one cloud per grasp (B, n, 3), for grasps `centers`
-    (B, 3), `frames` (B, 3, 3): frame (p − c), written per coordinate (as a matrix product or an
-    einsum it was slower on CPU)."""
-    d = [points[..., k] - centers[:, k : k + 1] for k in range(3)]  # (B, n) each
-    f = frames[:, :, :, None]
-    return tuple(d[0] * f[:, i, 0] + d[1] * f[:, i, 1] + d[2] * f[:, i, 2] for i in range(3))
-
-
 def _binned(points, valid, centers, frames, gripper) -> jax.Array:
     """Patches (B, 3, 24, 24) of grasps `centers` (B, 3), `frames` (B, 3, 3) on one cloud
     `points` (n, 3) shared by all, or one cloud per grasp (B, n, 3), with `valid` to match.
@@ -94,7 +86,7 @@ def _binned(points, valid, centers, frames, gripper) -> jax.Array:
     frames = jnp.asarray(frames, jnp.float32)
     centers = jnp.asarray(centers, jnp.float32)
     b = centers.shape[0]
-    x, y, z = _in_gcs(points, centers, frames)
+    x, y, z = to_grasp_frames(centers, frames, *(points[..., k] for k in range(3)))
     inside = valid & (jnp.abs(x) <= r) & (jnp.abs(y) <= r) & (z <= h)
     scale = PATCH_SIZE / (2.0 * r)
     col = jnp.clip(jnp.floor((x + r) * scale), 0, PATCH_SIZE - 1).astype(jnp.int32)
@@ -181,7 +173,7 @@ def soft_patches_from_points(
     n_cells = PATCH_SIZE * PATCH_SIZE
     points, frames, centers = jnp.asarray(points), jnp.asarray(frames), jnp.asarray(centers)
     b = centers.shape[0]
-    x, y, z = _in_gcs(points, centers, frames)
+    x, y, z = to_grasp_frames(centers, frames, *(points[..., k] for k in range(3)))
     # The band's far edge fades over `_BAND_FADE` (a point that crosses it moves the patch
     # smoothly); the hard binning's edge is sharp.
     fade = jnp.clip((h + _BAND_FADE - z) / _BAND_FADE, 0.0, 1.0)
