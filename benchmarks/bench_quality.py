@@ -649,7 +649,7 @@ def stages(args) -> None:
     def walk(mesh, profile):
         if isinstance(profile, tuple):  # (heights, hits, overflow), as at 74d5f7b
             return jax.vmap(walk_spokes, in_axes=(0, 0, None))(*profile[:2], gripper)
-        return jax.vmap(walk_spokes, in_axes=(0, None))(profile, gripper)
+        return walk_spokes(profile, gripper)  # batched since the walk follows faces
 
     def pads(mesh, c, a, r):
         return project_pads(mesh, c, a, r, gripper, settings, fallback=False)

@@ -127,19 +127,16 @@ def curved_meshes() -> dict:
 @pytest.mark.parametrize("kind, radius", CONVERGENCE_CASES)
 def test_quality_converges_in_the_profile_step(curved_meshes, kind, radius):
     """The default 1 mm profile gives q within 0.01 of a 4× finer one on spheres and cylinders of
-    radius 10–100 mm (the slope-based cliff test and the silhouette's turn; before, a 15 mm sphere
-    moved by 0.04)."""
+    radius 10–100 mm (the face-based cliff test, the profile through the faces between samples,
+    and the faces followed past the last sample; before, a 15 mm sphere moved by 0.04 and, with
+    a circle continuation, the 10 mm cylinder by 0.015)."""
     mesh = curved_meshes[(kind, radius)]
     grasps = curved_grasps(kind, radius)
     coarse = run(mesh, grasps)
     fine = run(mesh, grasps, FINE, FINE_SETTINGS)
     assert not coarse.overflow.any() and not fine.overflow.any()
     assert np.all(coarse.n_contact > 0)
-    # Measured shortfall: on the 10 mm cylinder the spokes oblique to its axis see an ellipse whose
-    # curvature grows towards the silhouette, which the circle continuation underestimates from
-    # the samples before it (|Δq| 0.015 there); every other case is within 0.01.
-    tol = 0.02 if (kind, radius) == ("cylinder", 0.010) else 0.01
-    np.testing.assert_allclose(coarse.q, fine.q, atol=tol, err_msg=f"{kind} r={radius}")
+    np.testing.assert_allclose(coarse.q, fine.q, atol=0.01, err_msg=f"{kind} r={radius}")
 
 
 def test_small_sphere_is_wrapped_to_its_silhouette(curved_meshes):

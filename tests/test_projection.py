@@ -18,7 +18,12 @@ import trimesh
 
 from vacgrasp_jax.geometry import frame_from_approach, vertical_ray_heights
 from vacgrasp_jax.sim.pad import pad_layout
-from vacgrasp_jax.sim.projection import project_pad, project_pads, surface_profiles
+from vacgrasp_jax.sim.projection import (
+    follow_faces,
+    project_pad,
+    project_pads,
+    surface_profiles,
+)
 from vacgrasp_jax.sim.quality import _batch_jit, grasp_quality
 from vacgrasp_jax.types import Gripper, Settings
 from vacgrasp_jax.world.meshes import load_folder, to_trimesh
@@ -99,6 +104,75 @@ def test_profiles_match_brute_force_ray_casting(meshes):
                 atol=1e-6,
                 err_msg=f"{name} grasp {i}",
             )
+
+
+@jax.jit
+def _dense_spokes(mesh, center, approach, radii):
+    """First hits along the spokes of `_SPOKES` at `radii`, every face tested (no culling)."""
+    frame = frame_from_approach(approach)
+    triangles = (mesh.triangles - center) @ frame.T
+    angles = 2 * math.pi * np.asarray(_SPOKES) / pad_layout(GRIPPER).n_spokes
+    directions = np.stack([np.cos(angles), np.sin(angles)], 1)
+    points = radii[None, :, None] * directions[:, None, :]
+    xy = triangles[:, :, :2]
+    centroid = jnp.mean(xy, axis=1)
+    radius2 = jnp.max(jnp.sum((xy - centroid[:, None]) ** 2, axis=-1), axis=1)
+    e1, e2 = xy[:, 1] - xy[:, 0], xy[:, 2] - xy[:, 0]
+    facing = (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) < -1e-3 * radius2
+    h = GRIPPER.band_height
+    height, hit = vertical_ray_heights(points.reshape(-1, 2), triangles, mesh.valid & facing, -h, h)
+    return height.reshape(points.shape[:2]), hit.reshape(points.shape[:2])
+
+
+_SPOKES = (0, 8, 17, 30)
+
+
+def test_following_faces_walks_the_surface_rays_would_sample(meshes):
+    """`follow_faces` from a profile sample to the end of the surface (a miss, a jump of more than
+    Δd, the band) against rays every 20 µm along the spoke: the same end and the same arc length
+    (the polyline of the dense rays), on the embedded torus's curved sides."""
+    mesh = meshes["torus"]
+    centers, approaches = grasps(mesh, seed=3, n=4, cone=math.radians(20.0))
+    profiles = _profiles(mesh, centers, approaches)
+    start, end = 0.010, GRIPPER.pad_radius
+    dense = np.arange(start, end, 20e-6, dtype=np.float32)
+    n_spokes = pad_layout(GRIPPER).n_spokes
+    height = np.zeros((len(centers), n_spokes), np.float32)
+    going = np.zeros((len(centers), n_spokes), bool)
+    expected = {}
+    for i in range(len(centers)):
+        z, hit = (np.asarray(x) for x in _dense_spokes(mesh, centers[i], approaches[i], dense))
+        for j, spoke in enumerate(_SPOKES):
+            if not hit[j, 0]:
+                continue
+            continuous = hit[j] & (np.abs(z[j] - z[j, 0]) <= GRIPPER.band_height)
+            continuous[1:] &= np.abs(np.diff(z[j])) <= GRIPPER.link_step
+            n = int(np.cumprod(continuous).sum())
+            arc = np.sum(np.hypot(np.diff(dense[:n]), np.diff(z[j, :n])))
+            # The rays stop up to a step before the surface does: up to a step of the last face.
+            slope = abs(z[j, n - 1] - z[j, n - 2]) / 20e-6
+            height[i, spoke], going[i, spoke] = z[j, 0], True
+            expected[i, spoke] = (dense[n - 1], arc, 25e-6 * math.hypot(1, slope), n < len(dense))
+    assert len(expected) >= 8
+    r = jnp.full(height.shape, start)
+    band = (jnp.full(height.shape, -GRIPPER.band_height), jnp.full(height.shape, 0.03))
+    r_end, _, walked, dropped = follow_faces(
+        profiles.faces,
+        r,
+        jnp.asarray(height),
+        jnp.full(height.shape, end),
+        band,
+        GRIPPER.link_step,
+        jnp.asarray(going),
+        hops=400,
+    )
+    assert not np.any(dropped)
+    ended = 0
+    for (i, spoke), (r_dense, arc, last_step, stops) in expected.items():
+        ended += stops
+        assert -1e-6 <= float(r_end[i, spoke]) - r_dense <= 25e-6, (i, spoke)
+        assert -1e-5 <= float(walked[i, spoke]) - arc <= 0.002 * arc + last_step, (i, spoke)
+    assert ended >= 2  # some walks end on the surface, not at the pad's rim
 
 
 @pytest.mark.slow  # two more compiles; the host-side fallback is tested below by default

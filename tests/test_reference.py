@@ -225,10 +225,12 @@ def test_elastic_reference_equals_hard_qp_when_feasible(example_matrices):
             assert ref["violation"] <= 1e-7, name
             assert ref["value"] == pytest.approx(residual, abs=1e-9), name
             # Exact penalty: the elastic optimum is the hard optimum (the wrench y is unique).
-            # T_z is in metres: near T_z = 0 a change of 1e-5 moves the value by only ~1e-10, the
-            # solvers' gap tolerance, so it is pinned less tightly than the forces.
+            # The objective is ½‖y − Λ‖², so a duality gap ε leaves y within √(2ε) of the
+            # optimum: at the solvers' gap tolerance (1e-10, relative to values ~1) that is
+            # ~1.4e-5, and two formulations can differ by that much (observed 1.5e-5 on the
+            # sphere 10 mm off its pole) while their values agree to 1e-9.
             gap = np.abs(ref["wrench"] - y_hard)
-            assert np.all(gap <= [1e-6, 1e-6, 1e-6, 1e-5]), f"{name}: {ref['wrench']} vs {y_hard}"
+            assert np.all(gap <= 3e-5), f"{name}: {ref['wrench']} vs {y_hard}"
             assert ref["value"] == pytest.approx(value_hard, rel=1e-5, abs=1e-9), name
         else:
             n_infeasible += 1

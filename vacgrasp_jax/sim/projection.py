@@ -23,9 +23,12 @@ For one grasp, in the gripper frame (GCS: origin at the contact point, +z the ap
    pad point reaches the surface only where |h − h₀| ≤ H. Contact along a spoke ends, for the rest
    of that spoke, at the first profile sample that has no hit, leaves the band, or is a cliff: a jump
    between neighbouring samples that the hit faces' slopes do not explain by more than a link Δd
-   (7). The end is then placed between the samples: where a curved profile turns vertical, or
-   where the last hit face leaves the spoke (see `walk_spokes`). Misses across a crack of the
-   scan (hit faces less than `_CRACK` apart along the spoke) do not end contact.
+   (7), measured between the faces themselves where the face hit at one sample meets the face
+   hit at the next. Past the last sample in contact the surface's own faces are followed
+   (`follow_faces`) to where they end, jump, or leave the band, and between samples the profile
+   runs through the points where each sample's face leaves or enters the spoke, so arc lengths
+   converge as the profile step shrinks (see `walk_spokes`). Misses across a crack of the scan
+   (hit faces less than `_CRACK` apart along the spoke) do not end contact.
 4. Walking. Ring k sits on the profile at the arc length it has at rest (the pad does not stretch,
    (4)), so Reg.V ends exactly at arc length r_v; radial increments are then ≥ 0 (6) and links are
    ≤ the ring step ≤ Δd (7) by construction, and the projection stays within r ≤ r_G (3). A vertex
@@ -68,14 +71,30 @@ _ATAN_COEFFS = (
 )
 # Angular margin of a face's spoke list [rad]: well above the atan error and round-off.
 _ANGLE_MARGIN = 1e-3
-# A profile that ends is continued to where it turns vertical if its circle gets there within this
-# many samples (see `walk_spokes`); the circle's curvature comes from two faceted slopes.
-_TURN_REACH = 4.0
 # Face slopes |dz/dr| are clipped here (faces seen almost edge-on; only compared, never used).
 _MAX_SLOPE = 1e4
 # A miss between two hit faces less than this far apart along the spoke [m] is a crack of the scan
 # (faces that do not quite meet, slivers seen edge-on), not a gap: the profile bridges it.
 _CRACK = 0.5e-3
+# How many faces `follow_faces` follows past the last profile sample in contact (a silhouette of
+# a fine scan can take a dozen within one profile step).
+_HOPS = 16
+
+
+@struct.dataclass
+class FacesAlong:
+    """The faces crossing each spoke, one entry per (face, spoke) crossing of a batch (B, n),
+    without gradients: on its `spoke` the mesh's face `face` spans t ∈ [entry, exit] [m] (entry
+    `NO_HIT` for an unused slot). `triangles`, `centers` and `frames` are the mesh's triangles and
+    the grasps' frames, to move the few faces `follow_faces` meets into GCS."""
+
+    spoke: jax.Array
+    entry: jax.Array
+    exit: jax.Array
+    face: jax.Array
+    triangles: jax.Array
+    centers: jax.Array
+    frames: jax.Array
 
 
 @struct.dataclass
@@ -90,6 +109,7 @@ class SurfaceProfiles:
         spoke of the faces that give the hit (two where the ray meets their shared edge).
       exits, entries: (B, n_spokes, n_profile) the radius [m] at which the farthest of those
         faces leaves the spoke (at most r_G) and the nearest enters it, where the hit is.
+      faces: the faces crossing each spoke (`FacesAlong`), to follow the surface between samples.
       demand: (B, 3) int, the sizes the cluster, crossing and sample lists needed (the last two
         only counted as far as the earlier lists reached); see `Settings.max_*`.
       overflow: (B,) bool, a list was too short: some demand exceeds its limit.
@@ -101,6 +121,7 @@ class SurfaceProfiles:
     slope_max: jax.Array
     exits: jax.Array
     entries: jax.Array
+    faces: FacesAlong
     demand: jax.Array
     overflow: jax.Array
 
@@ -201,10 +222,10 @@ def _clip_spoke(corners, ux, uy, length, tol=None):
     return t_min, t_max, outside
 
 
-def _faces_in_gcs(mesh: Mesh, ids: jax.Array, centers: jax.Array, frames: jax.Array):
+def _faces_in_gcs(triangles: jax.Array, ids: jax.Array, centers: jax.Array, frames: jax.Array):
     """The nine GCS vertex coordinates (a_x, a_y, a_z, b_x, …, c_z), each (B, k), of faces
-    `ids` (B, k): gathered from the mesh itself, then moved."""
-    rows = mesh.triangles.reshape(-1, 9)[ids]
+    `ids` (B, k): gathered from the mesh's `triangles` themselves, then moved."""
+    rows = triangles.reshape(-1, 9)[ids]
     coords = ()
     for v in range(3):
         coords += to_grasp_frames(centers, frames, *(rows[..., 3 * v + i] for i in range(3)))
@@ -325,11 +346,20 @@ def surface_profiles(
     spoke = (first + rank) % n_spokes
     ux, uy = cos[spoke], sin[spoke]
     face_ids = _rows(ids, face)
-    ax, ay, _, bx, by, _, cx, cy, _ = _faces_in_gcs(mesh, face_ids, *fixed)
+    ax, ay, _, bx, by, _, cx, cy, _ = _faces_in_gcs(mesh.triangles, face_ids, *fixed)
     corners = [(ax, ay), (bx, by), (cx, cy)]
     tol = 1e-4 * jnp.abs(_cross2(bx - ax, by - ay, cx - ax, cy - ay))
     t_min, t_max, outside = _clip_spoke(corners, ux, uy, r_g, tol)
     empty = ~crossing | outside
+    faces_along = FacesAlong(
+        spoke=spoke,
+        entry=jnp.where(empty | (t_max <= t_min), NO_HIT, t_min),
+        exit=t_max,
+        face=face_ids,
+        triangles=mesh.triangles,
+        centers=fixed[0],
+        frames=fixed[1],
+    )
     lo = jnp.maximum(jnp.ceil(t_min / step - 1e-3), 0).astype(jnp.int32)
     hi = jnp.minimum(jnp.floor(t_max / step + 1e-3), n_profile - 1).astype(jnp.int32)
     n_inside = jnp.where(empty, 0, jnp.maximum(hi - lo + 1, 0))
@@ -344,7 +374,7 @@ def surface_profiles(
     r = jnp.asarray(profile_radii(gripper), dtype)[sample]
     px, py = r * cos[spoke], r * sin[spoke]
     a_x, a_y, a_z, b_x, b_y, b_z, c_x, c_y, c_z = _faces_in_gcs(
-        mesh, _rows(face_ids, pair), centers, frames
+        mesh.triangles, _rows(face_ids, pair), centers, frames
     )
     twice_area = _cross2(b_x - a_x, b_y - a_y, c_x - a_x, c_y - a_y)
     inv = 1.0 / jnp.where(sampled & (twice_area < 0), twice_area, -1.0)
@@ -394,35 +424,131 @@ def surface_profiles(
         slope_max=slope_max.reshape(shape),
         exits=exits.reshape(shape),
         entries=entries.reshape(shape),
+        faces=faces_along,
         demand=demand,
         overflow=jnp.any(demand > jnp.array(limits, jnp.int32), axis=1),
     )
 
 
+def follow_faces(
+    faces: FacesAlong,
+    start: jax.Array,
+    height: jax.Array,
+    limit: jax.Array,
+    band: tuple[jax.Array, jax.Array],
+    jump: float,
+    going: jax.Array,
+    hops: int = _HOPS,
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Follow the surface along each spoke from radius `start` and `height` (B, n_spokes) outwards,
+    face after face, up to radius `limit`, for the spokes `going`.
+
+    At each step the visible face just beyond the radius reached (the lowest z among the faces
+    that cover it) is taken if it meets the surface followed so far to within `jump` [m], and
+    followed to where it leaves the spoke, reaches `limit`, or leaves the band `band` (z bounds,
+    (B, n_spokes) each); a step without such a face, or after `hops` faces, ends the walk. Exact
+    on a faceted surface: the profile the rays would sample as their spacing tends to zero.
+
+    Returns the radius and height reached and the arc length walked (vertical jumps included),
+    (B, n_spokes) each, and (B,) whether some faces ahead did not fit the walk's list (a quarter
+    of the crossings'; then redo the grasp with longer lists). No gradients: the faces are
+    bookkeeping.
+    """
+    b, n_spokes = start.shape
+    rows = n_spokes * jnp.arange(b, dtype=faces.spoke.dtype)[:, None]
+    # Only the faces on the part of a spoke still to walk can be met: those first, into a list
+    # a quarter as long as the crossings' (at most ~520 were needed on the YCB meshes, against
+    # lists of 2,048–8,192), by a running count and a scatter.
+    lim_c, start_c, going_c = (_rows(x, faces.spoke) for x in (limit, start, going))
+    ahead = going_c & (faces.entry <= lim_c) & (faces.exit > start_c)
+    size = max(faces.spoke.shape[1] // 4, 16)
+    rank = _scan(jnp.add, ahead.astype(jnp.int32)) - 1
+    n_ahead = rank[:, -1] + 1
+    slot = jnp.where(ahead & (rank < size), rank + size * jnp.arange(b)[:, None], b * size)
+    order = jnp.broadcast_to(jnp.arange(ahead.shape[1], dtype=jnp.int32), ahead.shape)
+    idx = jnp.zeros(b * size, jnp.int32).at[slot.reshape(-1)].set(order.reshape(-1), mode="drop")
+    idx = idx.reshape(b, size)
+    listed = jnp.arange(size) < n_ahead[:, None]
+    entry, exit_, spoke, face = (
+        _rows(x, idx) for x in (faces.entry, faces.exit, faces.spoke, faces.face)
+    )
+    entry = jnp.where(listed, entry, NO_HIT)
+    # Those faces in GCS, and each one's height along its spoke: z0 + slope · (t − entry).
+    ax, ay, az, bx, by, bz, cx, cy, cz = _faces_in_gcs(
+        faces.triangles, face, faces.centers, faces.frames
+    )
+    inv = _cross2(bx - ax, by - ay, cx - ax, cy - ay)
+    inv = 1.0 / jnp.where(inv != 0, inv, 1.0)
+    grad_x = _cross2(bz - az, by - ay, cz - az, cy - ay) * inv
+    grad_y = _cross2(bx - ax, bz - az, cx - ax, cz - az) * inv
+    angle = spoke.astype(ax.dtype) * (2 * math.pi / n_spokes)
+    ux, uy = jnp.cos(angle), jnp.sin(angle)
+    slope = jnp.clip(grad_x * ux + grad_y * uy, -_MAX_SLOPE, _MAX_SLOPE)
+    z0 = az + grad_x * (entry * ux - ax) + grad_y * (entry * uy - ay)
+    entry, exit_, z0, slope = (x.reshape(-1) for x in (entry, exit_, z0, slope))
+    cell = (spoke + rows).reshape(-1)
+    low, high = band
+    eps = 1e-6
+
+    def hop(state):
+        n, r, z, arc, going = state
+        r_c = r.reshape(-1)[cell]
+        covers = (entry <= r_c + eps) & (exit_ > r_c + eps)
+        here = z0 + slope * (r_c - entry)
+        key = jnp.where(covers, here + slope * eps, NO_HIT)  # the lower envelope beyond r
+        best = jnp.full(b * n_spokes, NO_HIT, r.dtype).at[cell].min(key)
+        winner = jnp.where(covers & (key == best[cell]), cell, b * n_spokes)
+        columns = jnp.stack([here, slope, -exit_], 1)
+        picked = jnp.full((b * n_spokes, 3), NO_HIT, r.dtype).at[winner].min(columns, mode="drop")
+        here, slope_w, out = (picked[:, i].reshape(b, n_spokes) for i in range(3))
+        out = -out
+        step_in = going & (best.reshape(b, n_spokes) < NO_HIT) & (jnp.abs(here - z) <= jump)
+        step_in = step_in & (here >= low) & (here <= high)
+        to = jnp.minimum(out, limit)
+        z_to = here + slope_w * (to - r)
+        leaves = (z_to < low) | (z_to > high)
+        bound = jnp.where(z_to > high, high, low)
+        to = jnp.where(leaves, r + (bound - here) / jnp.where(slope_w != 0, slope_w, 1.0), to)
+        z_to = jnp.where(leaves, bound, z_to)
+        walked = jnp.sqrt((to - r) ** 2 + (z_to - here) ** 2) + jnp.abs(here - z)
+        arc = arc + jnp.where(step_in, walked, 0.0)
+        r, z = jnp.where(step_in, to, r), jnp.where(step_in, z_to, z)
+        return n + 1, r, z, arc, step_in & ~leaves & (to < limit - eps)
+
+    # A loop, not unrolled: XLA would fuse each hop's arithmetic into the next one's gathers.
+    _, r, z, arc, going = jax.lax.while_loop(
+        lambda state: (state[0] < hops) & jnp.any(state[4]),
+        hop,
+        (0, start, height, jnp.zeros_like(start), going),
+    )
+    return r, z, arc, n_ahead > size
+
+
 def walk_spokes(
     profiles: SurfaceProfiles, gripper: Gripper
-) -> tuple[jax.Array, jax.Array, jax.Array]:
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """Place the rings on each spoke's profile by arc length (restrictions (2)–(7), see module doc),
-    for one grasp (`profiles` without the batch axis).
+    for a batch of grasps.
 
-    Returns ring radii and heights (n_spokes, n_rings) [m] and their contact flags.
+    Returns ring radii and heights (B, n_spokes, n_rings) [m], their contact flags, and (B,)
+    whether the walk past the last samples overflowed its list (see `follow_faces`).
     """
     step = profile_spacing(gripper)
     heights, hits = profiles.heights, profiles.hits
     slope_min, slope_max = profiles.slope_min, profiles.slope_max
-    n_profile = heights.shape[1]
+    n_profile = heights.shape[-1]
     rest = jnp.asarray(profile_radii(gripper), heights.dtype)
     tol = gripper.link_step
+    at = lambda x, k: jnp.take_along_axis(x, k, axis=-1)  # noqa: E731
+    take = lambda x, k: at(x, k)[..., 0]  # noqa: E731
 
     # Cracks: samples that miss between two hit faces less than `_CRACK` apart along the spoke
     # (the gap measured from face to face, not between samples, so the same at every δ), across
     # which the profile is smooth (the cliff test below, over the gap), are bridged by the chord.
     index = jnp.arange(n_profile)
-    prev_hit = jax.lax.cummax(jnp.where(hits, index, -1), axis=1)
-    next_hit = jax.lax.cummin(jnp.where(hits, index, n_profile), axis=1, reverse=True)
+    prev_hit = jax.lax.cummax(jnp.where(hits, index, -1), axis=2)
+    next_hit = jax.lax.cummin(jnp.where(hits, index, n_profile), axis=2, reverse=True)
     kb, ka = jnp.maximum(prev_hit, 0), jnp.minimum(next_hit, n_profile - 1)
-    at = lambda x, k: jnp.take_along_axis(x, k, axis=1)  # noqa: E731
-    take = lambda x, k: at(x, k)[:, 0]  # noqa: E731
     h_b = at(heights, kb)
     rise, span = at(heights, ka) - h_b, rest[ka] - rest[kb]
     lo = jnp.minimum(at(slope_min, kb), at(slope_min, ka))
@@ -443,107 +569,117 @@ def walk_spokes(
     slope_min = jnp.where(crack, jnp.minimum(lo, chord), slope_min)
     slope_max = jnp.where(crack, jnp.maximum(hi, chord), slope_max)
 
-    h0 = heights[:, :1]
+    # Between two samples the surface is not the chord: the face hit at the one sample goes on
+    # to where it leaves the spoke (`out`), the face hit at the next one starts where it enters
+    # (`into`), and between those two points lie the faces no sample hit (none where the two
+    # faces meet or overlap, `into` = `out`). Where a sample lies on an edge between faces (two
+    # slopes) or bridges a crack, its side of the segment is the chord.
+    single = jax.lax.stop_gradient(profiles.hits & (slope_min == slope_max) & ~crack)
+    r_a, r_b = rest[:-1], rest[1:]
+    out = jnp.where(single[..., :-1], jnp.clip(profiles.exits[..., :-1], r_a, r_b), r_a)
+    into = jnp.where(single[..., 1:], jnp.clip(profiles.entries[..., 1:], out, r_b), r_b)
+    h_a, h_b = heights[..., :-1], heights[..., 1:]
+    h_out = h_a + jax.lax.stop_gradient(slope_min[..., :-1] * (out - r_a))
+    h_into = h_b - jax.lax.stop_gradient(slope_min[..., 1:] * (r_b - into))
+    # Their heights take their gradients from the chord (the slopes are bookkeeping, without
+    # gradients), which is exact where one face spans the segment (a plane).
+    h_out, h_into = (
+        h_a + t * (h_b - h_a) + jax.lax.stop_gradient(h - h_a - t * (h_b - h_a))
+        for h, t in ((h_out, (out - r_a) / (r_b - r_a)), (h_into, (into - r_a) / (r_b - r_a)))
+    )
+
+    h0 = heights[..., :1]
     in_band = hits & (jnp.abs(heights - h0) <= gripper.band_height)
     # A cliff is a jump the surface's slopes do not explain: on a continuous profile the rise
-    # between two samples is δ times a slope between the hit faces' slopes at its ends (the mean
-    # value theorem, where the slope changes monotonically between them), so only a jump of more
-    # than one link Δd (7) beyond that interval ends contact. The test does not depend on δ: as δ
-    # shrinks it tends to "the profile is discontinuous by more than Δd".
-    rise = jnp.diff(heights, axis=1)
-    low = step * jnp.minimum(slope_min[:, :-1], slope_min[:, 1:])
-    high = step * jnp.maximum(slope_max[:, :-1], slope_max[:, 1:])
+    # over the part no face was seen on, from `out` to `into`, is its length times a slope
+    # between the faces' slopes at its ends (the mean value theorem, where the slope changes
+    # monotonically between them), so only a jump of more than one link Δd (7) beyond that
+    # interval ends contact. Where the two faces meet the test is exactly "the profile jumps by
+    # more than Δd", at any δ; elsewhere it tends to that as δ shrinks.
+    rise = h_into - h_out
+    gap = into - out
+    low = gap * jnp.minimum(slope_min[..., :-1], slope_min[..., 1:])
+    high = gap * jnp.maximum(slope_max[..., :-1], slope_max[..., 1:])
     smooth = (rise >= low - tol) & (rise <= high + tol)
-    bridgeable = jnp.concatenate([jnp.ones_like(h0, bool), smooth], axis=1)
-    on_surface = jnp.cumprod(in_band & bridgeable, axis=1).astype(bool)
+    bridgeable = jnp.concatenate([jnp.ones_like(h0, bool), smooth], axis=-1)
+    on_surface = jnp.cumprod(in_band & bridgeable, axis=-1).astype(bool)
 
-    # Where contact ends at a miss or a cliff just after the profile steepened, the surface may go
-    # on to turn vertical before the next sample (a sphere's or a cylinder's silhouette): the arc
-    # to there grows like √(δR), so cutting contact at the last sample would converge only as √δ.
-    # The profile is continued along a circle from the last hit, tangent to its face, to where it
-    # turns vertical: its curvature is the turn of the last two hit slopes (the hit faces' dz/dr),
-    # and since the next sample missed the surface, the turn is put no further out than that
-    # sample. Only a profile that visibly turns (its circle vertical within `_TURN_REACH` samples)
-    # is continued; a sharp edge, whose slope does not turn, is continued to its face's exit
-    # instead (below). The continuation is one more profile sample at the turn, reached along the
-    # last hit face and then the circle's arc.
-    n_on = jnp.sum(on_surface, axis=1)
-    slopes = 0.5 * (slope_min + slope_max)
-    # The last sample in contact, k, and how far its hit face goes on along the spoke, at most δ:
-    # both continuations below start along that face.
-    k = jnp.maximum(n_on - 1, 0)[:, None]
-    run = jnp.minimum(take(profiles.exits, k), rest[k[:, 0]] + step) - rest[k[:, 0]]
-    # A turn needs two samples in contact (then `last` is k).
-    last = jnp.maximum(n_on - 1, 1)[:, None]
-    h_last, h_before = take(heights, last), take(heights, last - 1)
-    slope_last = take(slopes, last)
-    # The last hit face goes on, straight, to where it leaves the spoke, and the circle starts
-    # there, tangent to it: on a faceted scan a steep last facet can rise several millimetres
-    # within δ, which a circle from the sample itself would miss.
-    straight = jnp.maximum(run, 0.0)
-    angle = jnp.arctan(slope_last)
-    turn = angle - jnp.arctan(take(slopes, last - 1))
-    curvature = turn / jnp.sqrt(step**2 + (h_last - h_before) ** 2)
-    inv = 1.0 / jnp.where(curvature > 0, curvature, 1.0)
-    rise_to_turn = 1.0 - jnp.sin(angle)
-    extent = rise_to_turn * inv
-    turns = (n_on >= 2) & (n_on < n_profile) & (curvature > 0) & (extent <= _TURN_REACH * step)
-    extent = jnp.minimum(extent, step - straight)
-    inv = extent / jnp.maximum(rise_to_turn, 1e-6)  # the circle's radius
-    drop = slope_last * straight + jnp.cos(angle) * inv
-    turns = turns & (jnp.abs(h_last + drop - h0[:, 0]) <= gripper.band_height)
-    turns = jax.lax.stop_gradient(turns)
-    at_turn = turns[:, None] & (index == n_on[:, None])
-    turn_arc = straight * jnp.sqrt(1.0 + slope_last**2) + (0.5 * math.pi - angle) * inv
-
-    # A contact that ends without a turn (at a box's edge, a step, a gap) ends where the last hit
-    # face leaves the spoke, up to δ beyond the last sample: cutting contact at the sample would
-    # end it δ/2 early on average, and q would change with δ. The profile is continued along
-    # that face to its exit (one more profile sample), where the next sample misses the surface
-    # or meets it farther from the pad; a nearer surface there may cover the face, and stays a
-    # cliff at the sample.
-    after = jnp.minimum(n_on, n_profile - 1)[:, None]
-    h_k = take(heights, k)
+    # Between the last sample in contact, k, and the next one the surface goes on: to a box's
+    # edge, up a sphere's or a cylinder's side to its silhouette (the arc to there grows like
+    # √(δR), so cutting contact at the sample would converge only as √δ), to a step or out of
+    # the band. Contact follows the hit faces themselves there (`follow_faces`), as far as the
+    # next sample, where that sample misses the surface or meets it farther from the pad (a
+    # nearer surface there may cover the faces, and stays a cliff at the sample): one more
+    # profile point, reached along the faces' polyline, whose arc length is walked exactly.
+    n_on = jnp.sum(on_surface, axis=-1)
+    k = jnp.maximum(n_on - 1, 0)[..., None]
+    after = jnp.minimum(n_on, n_profile - 1)[..., None]
+    h_k, r_k = take(heights, k), rest[k[..., 0]]
     behind = ~take(hits, after) | (take(heights, after) > h_k)
-    h_edge = h_k + take(slopes, k) * run
-    edges = (
-        (n_on >= 1)
-        & (n_on < n_profile)
-        & ~turns
-        & behind
-        & (run > 1e-3 * step)
-        & (jnp.abs(h_edge - h0[:, 0]) <= gripper.band_height)
+    going = (n_on >= 1) & (n_on < n_profile) & behind
+    fixed = jax.lax.stop_gradient((r_k, h_k, h0[..., 0], going))
+    band = (fixed[2] - gripper.band_height, fixed[2] + gripper.band_height)
+    r_end, h_end, walked, dropped = follow_faces(
+        profiles.faces, fixed[0], fixed[1], fixed[0] + step, band, tol, fixed[3]
     )
-    at_edge = jax.lax.stop_gradient(edges)[:, None] & (index == n_on[:, None])
+    ends = fixed[3] & (r_end > fixed[0] + 1e-3 * step)
+    at_end = ends[..., None] & (index == n_on[..., None])
+    radii = jnp.where(at_end, r_end[..., None], rest)
+    heights = jnp.where(at_end, (h_k + (h_end - fixed[1]))[..., None], heights)
+    on_surface = on_surface | at_end
 
-    radii = jnp.where(at_turn, (rest[last[:, 0]] + straight + extent)[:, None], rest)
-    radii = jnp.where(at_edge, (rest[k[:, 0]] + run)[:, None], radii)
-    heights = jnp.where(at_turn, (h_last + drop)[:, None], heights)
-    heights = jnp.where(at_edge, h_edge[:, None], heights)
-    on_surface = on_surface | at_turn | at_edge
+    # The profile goes through both face points (exact where at most three faces cross the
+    # segment), so its arc length, where the rings go, converges as δ → 0 on a rough scan too: a
+    # chord cuts across the facets, and the rings would sit up to a fraction of a millimetre
+    # farther out at a coarser δ. The last segment is walked by `follow_faces` instead.
+    inner = ~at_end[..., 1:]
+    out, h_out = jnp.where(inner, out, r_a), jnp.where(inner, h_out, h_a)
+    into, h_into = (
+        jnp.where(inner, into, radii[..., 1:]),
+        jnp.where(inner, h_into, heights[..., 1:]),
+    )
+    both = on_surface[..., :-1] & on_surface[..., 1:]
+
+    def dense(x, x_out, x_into):
+        # Each segment as three: sample, the first face's exit, the second face's entry.
+        return jnp.concatenate(
+            [jnp.stack([x[..., :-1], x_out, x_into], -1).reshape(*x.shape[:-1], -1), x[..., -1:]],
+            axis=-1,
+        )
+
+    radii = dense(radii, out, into)
+    heights = dense(heights, h_out, h_into)
+    on_surface = dense(on_surface, both, both)
+    last_piece = dense(jnp.zeros_like(at_end), jnp.zeros_like(both), at_end[..., 1:])
 
     # Beyond the contact part the profile is meaningless: freeze it so lengths stay finite.
     clean = jnp.where(on_surface, heights, 0.0)
-    clean_rise = jnp.where(on_surface[:, 1:], jnp.diff(clean, axis=1), 0.0)
-    segment = jnp.sqrt(jnp.diff(radii, axis=1) ** 2 + clean_rise**2)
-    # The turn's segment is the circle's arc, not its chord.
-    segment = jnp.where(at_turn[:, 1:], turn_arc[:, None], segment)
-    arc = jnp.concatenate([jnp.zeros_like(h0), jnp.cumsum(segment, axis=1)], axis=1)
-    reach = jnp.where(on_surface[:, 0], jnp.max(jnp.where(on_surface, arc, 0.0), axis=1), -1.0)
+    clean_rise = jnp.where(on_surface[..., 1:], jnp.diff(clean, axis=-1), 0.0)
+    squared = jnp.diff(radii, axis=-1) ** 2 + clean_rise**2
+    # Pieces of no length (a sample's face reaches the next sample): no NaN through the root.
+    segment = jnp.where(squared > 0, jnp.sqrt(jnp.where(squared > 0, squared, 1.0)), 0.0)
+    # The last segment is the faces' polyline, not its chord.
+    segment = jnp.where(last_piece[..., 1:], walked[..., None], segment)
+    arc = jnp.concatenate([jnp.zeros_like(h0), jnp.cumsum(segment, axis=-1)], axis=-1)
+    reach = jnp.where(on_surface[..., 0], jnp.max(jnp.where(on_surface, arc, 0.0), axis=-1), -1.0)
 
     rings = jnp.asarray(ring_arcs(gripper))
 
-    def place(arc_s, clean_s, segment_s, radii_s):
-        # searchsorted(side="right") as a count: 13 × 26 compares vectorise, a binary search not.
-        j = jnp.clip(jnp.sum(arc_s[None, :] <= rings[:, None], axis=1) - 1, 0, n_profile - 2)
-        frac = jnp.clip((rings - arc_s[j]) / segment_s[j], 0.0, 1.0)
-        radius = radii_s[j] + frac * (radii_s[j + 1] - radii_s[j])
-        height = clean_s[j] + frac * (clean_s[j + 1] - clean_s[j])
-        return radius, height
-
-    radius, height = jax.vmap(place)(arc, clean, segment, radii)
-    contact = rings[None, :] <= reach[:, None] + 1e-3 * step
-    return radius, height, contact
+    # searchsorted(side="right") as a count (13 × 76 compares per spoke vectorise, a search not),
+    # then linear interpolation inside the segment found, each a flat gather.
+    n_points = arc.shape[-1]
+    j = jnp.sum(arc[..., None, :] <= rings[:, None], axis=-1) - 1
+    j = jnp.clip(j, 0, n_points - 2) + n_points * jnp.arange(arc[..., 0].size).reshape(
+        arc.shape[:-1] + (1,)
+    )
+    flat = lambda x: x.reshape(-1)[j]  # noqa: E731
+    length = jnp.concatenate([segment, jnp.ones_like(segment[..., :1])], axis=-1)
+    length = flat(length)
+    frac = jnp.clip((rings - flat(arc)) / jnp.where(length > 0, length, 1.0), 0.0, 1.0)
+    radius = flat(radii) + frac * (flat(jnp.roll(radii, -1, axis=-1)) - flat(radii))
+    height = flat(clean) + frac * (flat(jnp.roll(clean, -1, axis=-1)) - flat(clean))
+    contact = rings <= reach[..., None] + 1e-3 * step
+    return radius, height, contact, dropped
 
 
 def _pads(
@@ -559,8 +695,9 @@ def _pads(
     centers = jnp.asarray(centers, float)
     frames = jax.vmap(frame_from_approach)(jnp.asarray(approaches, float), rolls)
     profiles = surface_profiles(mesh, centers, frames, gripper, settings)
-    heights, hits, overflow = profiles.heights, profiles.hits, profiles.overflow
-    radius, height, contact = jax.vmap(walk_spokes, in_axes=(0, None))(profiles, gripper)
+    heights, hits = profiles.heights, profiles.hits
+    radius, height, contact, dropped = walk_spokes(profiles, gripper)
+    overflow = profiles.overflow | dropped
 
     angles = jnp.asarray(layout.spoke_angles)[:, None]
     ring_xyz = jnp.stack([radius * jnp.cos(angles), radius * jnp.sin(angles), height], axis=-1)
