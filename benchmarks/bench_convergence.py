@@ -23,6 +23,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from vacgrasp_jax.sim.quality import grasp_quality
@@ -57,6 +58,8 @@ def main() -> None:
     fine = dataclasses.replace(default, profile_step=default.profile_step / args.factor)
     rows, every = [], []
     start = time.perf_counter()
+    out = args.csv.open("w", newline="") if args.csv else None
+    writer = None
     print("| set | mesh | faces | median \\|Δq\\| | p95 | max | within 0.01 | overflow |")
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     for folder in args.meshes:
@@ -85,6 +88,15 @@ def main() -> None:
             }
             rows.append(row)
             every.append(delta)
+            if out is not None:  # row by row: a run cut short keeps what it measured
+                writer = writer or csv.DictWriter(out, fieldnames=list(row))
+                if len(rows) == 1:
+                    writer.writeheader()
+                writer.writerow(row)
+                out.flush()
+            # Every mesh compiles programs of its own (its bucket and list sizes, two profile
+            # steps): dropping them keeps a long run from exhausting the compiler's memory.
+            jax.clear_caches()
             print(
                 f"| {row['set']} | {name} | {row['faces']:,} | {row['median']:.4f} | "
                 f"{row['p95']:.4f} | {row['max']:.3f} | {row['within']:.0%} | {overflow} |",
@@ -99,11 +111,8 @@ def main() -> None:
         f"{np.percentile(every, 95):.4f}, max {every.max():.3f}; meshes with p95 ≤ 0.01: "
         f"{n_ok} of {len(rows)}; {time.perf_counter() - start:.0f} s"
     )
-    if args.csv:
-        with args.csv.open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
+    if out is not None:
+        out.close()
 
 
 if __name__ == "__main__":

@@ -335,3 +335,37 @@ def _arrays(mesh):
     """Vertices and faces of a `Mesh`'s valid triangles."""
     triangles = np.asarray(mesh.triangles)[np.asarray(mesh.valid)].reshape(-1, 3)
     return triangles, np.arange(len(triangles)).reshape(-1, 3)
+
+
+# Measured with `benchmarks/bench_convergence.py` (same grasps): the fixture meshes whose 95th
+# percentile of |Δq| is within the issue's 0.01. The power drill, tomato soup can, mug and plate
+# are not yet (0.010–0.032, README): steep walls seen through gaps between their faces, where the
+# cliff test over the unseen part still depends on the step.
+CONVERGED_P95 = ("003_cracker_box", "013_apple", "048_hammer")
+
+
+@pytest.mark.slow  # ~3 min: two profile steps on eight 3k-face scans
+def test_quality_converges_on_the_ycb_fixture_scans(ycb_fixture_dir):
+    """96 random grasps within 20° of the normal per fixture mesh, the default 1 mm profile against
+    0.25 mm: median |Δq| ≤ 0.001 on every mesh, 95th percentile ≤ 0.01 on those of
+    `CONVERGED_P95`."""
+    import dataclasses
+
+    from vacgrasp_jax.world.meshes import load_folder, to_trimesh
+    from vacgrasp_jax.world.sampling import sample_surface_grasps
+
+    for name, mesh in sorted(load_folder(ycb_fixture_dir).items()):
+        base = Settings().for_mesh(mesh)
+        fine_settings = dataclasses.replace(
+            base, max_samples=4 * base.max_samples, max_crossings=4 * base.max_crossings
+        )
+        centers, approaches = sample_surface_grasps(
+            to_trimesh(mesh), 96, seed=0, cone_angle=math.radians(20)
+        )
+        coarse = grasp_quality(mesh, centers, approaches)
+        fine = grasp_quality(mesh, centers, approaches, gripper=FINE, settings=fine_settings)
+        assert not np.any(coarse.overflow) and not np.any(fine.overflow), name
+        delta = np.abs(np.asarray(coarse.q) - np.asarray(fine.q))
+        assert np.median(delta) <= 1e-3, (name, np.median(delta))
+        if name in CONVERGED_P95:
+            assert np.percentile(delta, 95) <= 0.01, (name, np.percentile(delta, 95))
