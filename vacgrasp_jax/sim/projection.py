@@ -601,6 +601,22 @@ def walk_spokes(
     low = gap * jnp.minimum(slope_min[..., :-1], slope_min[..., 1:])
     high = gap * jnp.maximum(slope_max[..., :-1], slope_max[..., 1:])
     smooth = (rise >= low - tol) & (rise <= high + tol)
+    # Where the test passes only by the slopes' allowance (faces unseen between, and more rise
+    # than Δd), the first such step on each spoke is walked face by face (`follow_faces`): the
+    # surface is continuous there only if the walk gets from the one face to the other.
+    allowed = smooth & (gap > 1e-3 * step) & (jnp.abs(rise) > tol)
+    allowed = jax.lax.stop_gradient(allowed & single[..., :-1] & single[..., 1:])
+    first = jnp.argmax(allowed, axis=-1)[..., None]
+    some = jnp.any(allowed, axis=-1)
+    bridge = jax.lax.stop_gradient(tuple(take(x, first) for x in (out, h_out, into, h_into)))
+    band = jax.lax.stop_gradient(
+        (h0[..., 0] - gripper.band_height, h0[..., 0] + gripper.band_height)
+    )
+    r_to, z_to, _, dropped_between = follow_faces(
+        profiles.faces, bridge[0], bridge[1], bridge[2], band, tol, some
+    )
+    broken = some & ((r_to < bridge[2] - 1e-6) | (jnp.abs(z_to - bridge[3]) > tol))
+    smooth = smooth & ~(broken[..., None] & (jnp.arange(n_profile - 1) == first))
     bridgeable = jnp.concatenate([jnp.ones_like(h0, bool), smooth], axis=-1)
     on_surface = jnp.cumprod(in_band & bridgeable, axis=-1).astype(bool)
 
@@ -618,7 +634,6 @@ def walk_spokes(
     behind = ~take(hits, after) | (take(heights, after) > h_k)
     going = (n_on >= 1) & (n_on < n_profile) & behind
     fixed = jax.lax.stop_gradient((r_k, h_k, h0[..., 0], going))
-    band = (fixed[2] - gripper.band_height, fixed[2] + gripper.band_height)
     r_end, h_end, walked, dropped = follow_faces(
         profiles.faces, fixed[0], fixed[1], fixed[0] + step, band, tol, fixed[3]
     )
@@ -679,7 +694,7 @@ def walk_spokes(
     radius = flat(radii) + frac * (flat(jnp.roll(radii, -1, axis=-1)) - flat(radii))
     height = flat(clean) + frac * (flat(jnp.roll(clean, -1, axis=-1)) - flat(clean))
     contact = rings <= reach[..., None] + 1e-3 * step
-    return radius, height, contact, dropped
+    return radius, height, contact, dropped | dropped_between
 
 
 def _pads(
