@@ -338,9 +338,8 @@ def _arrays(mesh):
 
 
 # Measured with `benchmarks/bench_convergence.py` (same grasps): the fixture meshes whose 95th
-# percentile of |Δq| is within the 0.01. The power drill, tomato soup can, mug and plate
-# are not yet (0.010–0.032, README): steep walls seen through gaps between their faces, where the
-# cliff test over the unseen part still depends on the step.
+# percentile of |Δq| is within the 0.01. The clamp, plate, mug, power drill and tomato
+# soup can are not yet (0.010–0.033, README).
 CONVERGED_P95 = ("003_cracker_box", "013_apple", "048_hammer")
 
 
