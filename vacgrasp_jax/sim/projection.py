@@ -139,26 +139,17 @@ def _scan(op, x: jax.Array) -> jax.Array:
     return jax.lax.associative_scan(op, x, axis=1)
 
 
-def _first_indices(mask: jax.Array, size: int, block: int = 16):
-    """Per grasp, the indices of the first `size` True entries of `mask` (B, n), their validity,
-    and the number of True entries (B,) (more than `size`: some were dropped).
-
-    Running counts of blocks of 16, then the k-th entry's block by counting blocks whose running
-    count falls short of k, then its place inside the block: no scatter, no per-entry running count.
-    """
+def _compact(mask: jax.Array, size: int):
+    """Per grasp, the indices of the first `size` True entries of `mask` (B, n) in order, their
+    validity (B, size), and the number of True entries (B,) (more than `size`: some were dropped):
+    a running count and a scatter."""
     b, n = mask.shape
-    if n % block:
-        block = 1
-    blocks = mask.reshape(b, n // block, block).astype(jnp.int32)
-    counts = jnp.sum(blocks, axis=2)
-    running = jnp.cumsum(counts, axis=1)
-    k = jnp.arange(1, size + 1, dtype=jnp.int32)
-    which = jnp.minimum(jnp.sum(running[:, None, :] < k[None, :, None], axis=2), n // block - 1)
-    rank = k - (_rows(running, which) - _rows(counts, which))  # k-th True is rank-th of its block
-    inside = jnp.cumsum(_rows(blocks, which), axis=2) < rank[..., None]
-    total = running[:, -1]
-    idx = jnp.minimum(which * block + jnp.sum(inside, axis=2), n - 1)
-    return idx, k[None] <= total[:, None], total
+    rank = _scan(jnp.add, mask.astype(jnp.int32)) - 1
+    total = rank[:, -1] + 1
+    slot = jnp.where(mask & (rank < size), rank + size * jnp.arange(b)[:, None], b * size)
+    order = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), mask.shape)
+    idx = jnp.zeros(b * size, jnp.int32).at[slot.reshape(-1)].set(order.reshape(-1), mode="drop")
+    return idx.reshape(b, size), jnp.arange(size) < total[:, None], total
 
 
 def _expand(counts: jax.Array, payload: jax.Array, payload_bits: int, size: int):
@@ -222,25 +213,26 @@ def _clip_spoke(corners, ux, uy, length, tol=None):
     return t_min, t_max, outside
 
 
-def _faces_in_gcs(triangles: jax.Array, ids: jax.Array, centers: jax.Array, frames: jax.Array):
-    """The nine GCS vertex coordinates (a_x, a_y, a_z, b_x, …, c_z), each (B, k), of faces
-    `ids` (B, k): gathered from the mesh's `triangles` themselves, then moved."""
-    rows = triangles.reshape(-1, 9)[ids]
+def _rows_in_gcs(rows: jax.Array, centers: jax.Array, frames: jax.Array):
+    """The nine GCS vertex coordinates (a_x, a_y, a_z, b_x, …, c_z), each (B, k), of the faces
+    whose WCS vertices are `rows` (B, k, 9)."""
     coords = ()
     for v in range(3):
         coords += to_grasp_frames(centers, frames, *(rows[..., 3 * v + i] for i in range(3)))
     return coords
+
+
+def _faces_in_gcs(triangles: jax.Array, ids: jax.Array, centers: jax.Array, frames: jax.Array):
+    """`_rows_in_gcs` of faces `ids` (B, k): gathered from the mesh's `triangles` themselves."""
+    return _rows_in_gcs(triangles.reshape(-1, 9)[ids], centers, frames)
 
 
 def _clusters_in_gcs(mesh: Mesh, clusters: jax.Array, centers: jax.Array, frames: jax.Array):
-    """As `_faces_in_gcs` for all faces of `clusters` (B, k), (B, 16 k) each: one gather of a
+    """`_rows_in_gcs` of all faces of `clusters` (B, k), (B, 16 k) each: one gather of a
     cluster's 16 faces as a row (a gather per face costs ~2× more on CPU)."""
     b, k = clusters.shape
-    rows = mesh.triangles.reshape(-1, CLUSTER_SIZE * 9)[clusters].reshape(b, k * CLUSTER_SIZE, 9)
-    coords = ()
-    for v in range(3):
-        coords += to_grasp_frames(centers, frames, *(rows[..., 3 * v + i] for i in range(3)))
-    return coords
+    rows = mesh.triangles.reshape(-1, CLUSTER_SIZE * 9)[clusters]
+    return _rows_in_gcs(rows.reshape(b, k * CLUSTER_SIZE, 9), centers, frames)
 
 
 def cull_faces(
@@ -263,7 +255,7 @@ def cull_faces(
         & (jnp.abs(z) <= gripper.band_height + radii)
     )
     n_clusters = radii.shape[0]
-    idx, ok, n_near = _first_indices(near, min(max_clusters, n_clusters))
+    idx, ok, n_near = _compact(near, min(max_clusters, n_clusters))
     ids = (idx[..., None] * CLUSTER_SIZE + jnp.arange(CLUSTER_SIZE, dtype=idx.dtype)).reshape(
         idx.shape[0], -1
     )
@@ -430,50 +422,35 @@ def surface_profiles(
     )
 
 
-def follow_faces(
-    faces: FacesAlong,
-    start: jax.Array,
-    height: jax.Array,
-    limit: jax.Array,
-    band: tuple[jax.Array, jax.Array],
-    jump: float,
-    going: jax.Array,
-    hops: int = _HOPS,
-) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-    """Follow the surface along each spoke from radius `start` and `height` (B, n_spokes) outwards,
-    face after face, up to radius `limit`, for the spokes `going`.
+@struct.dataclass
+class _Listed:
+    """The crossings a face walk may meet, flat over the batch (B · size): where each face enters
+    and leaves its spoke [m], its height at the entry and its slope along the spoke, and its
+    spoke's cell (grasp · n_spokes + spoke)."""
 
-    At each step the visible face just beyond the radius reached (the lowest z among the faces
-    that cover it) is taken if it meets the surface followed so far to within `jump` [m], and
-    followed to where it leaves the spoke, reaches `limit`, or leaves the band `band` (z bounds,
-    (B, n_spokes) each); a step without such a face, or after `hops` faces, ends the walk. Exact
-    on a faceted surface: the profile the rays would sample as their spacing tends to zero.
+    entry: jax.Array
+    exit: jax.Array
+    z0: jax.Array
+    slope: jax.Array
+    cell: jax.Array
 
-    Returns the radius and height reached and the arc length walked (vertical jumps included),
-    (B, n_spokes) each, and (B,) whether some faces ahead did not fit the walk's list (a quarter
-    of the crossings'; then redo the grasp with longer lists). No gradients: the faces are
-    bookkeeping.
-    """
-    b, n_spokes = start.shape
-    rows = n_spokes * jnp.arange(b, dtype=faces.spoke.dtype)[:, None]
-    # Only the faces on the part of a spoke still to walk can be met: those first, into a list
-    # a quarter as long as the crossings' (at most ~520 were needed on the YCB meshes, against
-    # lists of 2,048–8,192), by a running count and a scatter.
-    lim_c, start_c, going_c = (_rows(x, faces.spoke) for x in (limit, start, going))
-    ahead = going_c & (faces.entry <= lim_c) & (faces.exit > start_c)
-    size = max(faces.spoke.shape[1] // 4, 16)
-    rank = _scan(jnp.add, ahead.astype(jnp.int32)) - 1
-    n_ahead = rank[:, -1] + 1
-    slot = jnp.where(ahead & (rank < size), rank + size * jnp.arange(b)[:, None], b * size)
-    order = jnp.broadcast_to(jnp.arange(ahead.shape[1], dtype=jnp.int32), ahead.shape)
-    idx = jnp.zeros(b * size, jnp.int32).at[slot.reshape(-1)].set(order.reshape(-1), mode="drop")
-    idx = idx.reshape(b, size)
-    listed = jnp.arange(size) < n_ahead[:, None]
+
+def _faces_ahead(faces: FacesAlong, spans) -> tuple[_Listed, jax.Array]:
+    """The crossings that overlap one of the `spans` (lo, hi, going), (B, n_spokes) each: those
+    on a spoke `going` that meet its part [lo, hi]. Listed in order, into a list a quarter as long
+    as the crossings' (a walk needs at most ~520 of 2,048–8,192 on the YCB meshes), and moved into
+    GCS. Returns them and (B,) whether some did not fit."""
+    b, n_spokes = spans[0][0].shape
+    ahead = False
+    for lo, hi, going in spans:
+        lo_c, hi_c, going_c = (_rows(x, faces.spoke) for x in (lo, hi, going))
+        ahead = ahead | (going_c & (faces.entry <= hi_c) & (faces.exit > lo_c))
+    idx, listed, n_ahead = _compact(ahead, max(faces.spoke.shape[1] // 4, 16))
     entry, exit_, spoke, face = (
         _rows(x, idx) for x in (faces.entry, faces.exit, faces.spoke, faces.face)
     )
     entry = jnp.where(listed, entry, NO_HIT)
-    # Those faces in GCS, and each one's height along its spoke: z0 + slope · (t − entry).
+    # Each face's height along its spoke: z0 + slope · (t − entry).
     ax, ay, az, bx, by, bz, cx, cy, cz = _faces_in_gcs(
         faces.triangles, face, faces.centers, faces.frames
     )
@@ -485,8 +462,15 @@ def follow_faces(
     ux, uy = jnp.cos(angle), jnp.sin(angle)
     slope = jnp.clip(grad_x * ux + grad_y * uy, -_MAX_SLOPE, _MAX_SLOPE)
     z0 = az + grad_x * (entry * ux - ax) + grad_y * (entry * uy - ay)
-    entry, exit_, z0, slope = (x.reshape(-1) for x in (entry, exit_, z0, slope))
-    cell = (spoke + rows).reshape(-1)
+    rows = n_spokes * jnp.arange(b, dtype=spoke.dtype)[:, None]
+    listed = _Listed(*(x.reshape(-1) for x in (entry, exit_, z0, slope, spoke + rows)))
+    return listed, n_ahead > idx.shape[1]
+
+
+def _walk_faces(listed: _Listed, start, height, limit, band, jump, going, hops):
+    """`follow_faces` over the faces `listed`: the radius, height and arc length reached."""
+    b, n_spokes = start.shape
+    entry, exit_, z0, slope, cell = listed.entry, listed.exit, listed.z0, listed.slope, listed.cell
     low, high = band
     eps = 1e-6
 
@@ -516,12 +500,40 @@ def follow_faces(
         return n + 1, r, z, arc, step_in & ~leaves & (to < limit - eps)
 
     # A loop, not unrolled: XLA would fuse each hop's arithmetic into the next one's gathers.
-    _, r, z, arc, going = jax.lax.while_loop(
+    _, r, z, arc, _ = jax.lax.while_loop(
         lambda state: (state[0] < hops) & jnp.any(state[4]),
         hop,
         (0, start, height, jnp.zeros_like(start), going),
     )
-    return r, z, arc, n_ahead > size
+    return r, z, arc
+
+
+def follow_faces(
+    faces: FacesAlong,
+    start: jax.Array,
+    height: jax.Array,
+    limit: jax.Array,
+    band: tuple[jax.Array, jax.Array],
+    jump: float,
+    going: jax.Array,
+    hops: int = _HOPS,
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Follow the surface along each spoke from radius `start` and `height` (B, n_spokes) outwards,
+    face after face, up to radius `limit`, for the spokes `going`.
+
+    At each step the visible face just beyond the radius reached (the lowest z among the faces
+    that cover it) is taken if it meets the surface followed so far to within `jump` [m], and
+    followed to where it leaves the spoke, reaches `limit`, or leaves the band `band` (z bounds,
+    (B, n_spokes) each); a step without such a face, or after `hops` faces, ends the walk. Exact
+    on a faceted surface: the profile the rays would sample as their spacing tends to zero.
+
+    Returns the radius and height reached and the arc length walked (vertical jumps included),
+    (B, n_spokes) each, and (B,) whether some faces ahead did not fit the walk's list (a quarter
+    of the crossings'; then redo the grasp with longer lists). No gradients: the faces are
+    bookkeeping.
+    """
+    listed, dropped = _faces_ahead(faces, [(start, limit, going)])
+    return *_walk_faces(listed, start, height, limit, band, jump, going, hops), dropped
 
 
 def walk_spokes(
@@ -608,15 +620,6 @@ def walk_spokes(
     allowed = jax.lax.stop_gradient(allowed & single[..., :-1] & single[..., 1:])
     first = jnp.argmax(allowed, axis=-1)[..., None]
     some = jnp.any(allowed, axis=-1)
-    bridge = jax.lax.stop_gradient(tuple(take(x, first) for x in (out, h_out, into, h_into)))
-    band = jax.lax.stop_gradient(
-        (h0[..., 0] - gripper.band_height, h0[..., 0] + gripper.band_height)
-    )
-    r_to, z_to, _, dropped_between = follow_faces(
-        profiles.faces, bridge[0], bridge[1], bridge[2], band, tol, some
-    )
-    broken = some & ((r_to < bridge[2] - 1e-6) | (jnp.abs(z_to - bridge[3]) > tol))
-    smooth = smooth & ~(broken[..., None] & (jnp.arange(n_profile - 1) == first))
     bridgeable = jnp.concatenate([jnp.ones_like(h0, bool), smooth], axis=-1)
     on_surface = jnp.cumprod(in_band & bridgeable, axis=-1).astype(bool)
 
@@ -627,20 +630,39 @@ def walk_spokes(
     # next sample, where that sample misses the surface or meets it farther from the pad (a
     # nearer surface there may cover the faces, and stays a cliff at the sample): one more
     # profile point, reached along the faces' polyline, whose arc length is walked exactly.
+    # The faces both walks may meet are listed once: those of the doubtful step's segment, and
+    # of the segment after the last sample in contact (k = the step's start, where it breaks).
+    n_seen = jnp.sum(on_surface, axis=-1)
+    k_seen = jnp.maximum(n_seen - 1, 0)
+    spans = [
+        (rest[first[..., 0]], rest[jnp.minimum(first[..., 0] + 1, n_profile - 1)], some),
+        (rest[k_seen], rest[k_seen] + step, (n_seen >= 1) & (n_seen < n_profile)),
+    ]
+    listed, dropped = _faces_ahead(profiles.faces, jax.lax.stop_gradient(spans))
+    band = jax.lax.stop_gradient(
+        (h0[..., 0] - gripper.band_height, h0[..., 0] + gripper.band_height)
+    )
+    out_f, h_out_f, into_f, h_into_f = jax.lax.stop_gradient(
+        tuple(take(x, first) for x in (out, h_out, into, h_into))
+    )
+    r_to, z_to, _ = _walk_faces(listed, out_f, h_out_f, into_f, band, tol, some, _HOPS)
+    broken = some & ((r_to < into_f - 1e-6) | (jnp.abs(z_to - h_into_f) > tol))
+    on_surface = on_surface & ~(broken[..., None] & (index > first))
+
     n_on = jnp.sum(on_surface, axis=-1)
     k = jnp.maximum(n_on - 1, 0)[..., None]
     after = jnp.minimum(n_on, n_profile - 1)[..., None]
     h_k, r_k = take(heights, k), rest[k[..., 0]]
     behind = ~take(hits, after) | (take(heights, after) > h_k)
-    going = (n_on >= 1) & (n_on < n_profile) & behind
-    fixed = jax.lax.stop_gradient((r_k, h_k, h0[..., 0], going))
-    r_end, h_end, walked, dropped = follow_faces(
-        profiles.faces, fixed[0], fixed[1], fixed[0] + step, band, tol, fixed[3]
+    going = jax.lax.stop_gradient((n_on >= 1) & (n_on < n_profile) & behind)
+    r_start, h_start = jax.lax.stop_gradient((r_k, h_k))
+    r_end, h_end, walked = _walk_faces(
+        listed, r_start, h_start, r_start + step, band, tol, going, _HOPS
     )
-    ends = fixed[3] & (r_end > fixed[0] + 1e-3 * step)
+    ends = going & (r_end > r_start + 1e-3 * step)
     at_end = ends[..., None] & (index == n_on[..., None])
     radii = jnp.where(at_end, r_end[..., None], rest)
-    heights = jnp.where(at_end, (h_k + (h_end - fixed[1]))[..., None], heights)
+    heights = jnp.where(at_end, (h_k + (h_end - h_start))[..., None], heights)
     on_surface = on_surface | at_end
 
     # The profile goes through both face points (exact where at most three faces cross the
@@ -694,7 +716,7 @@ def walk_spokes(
     radius = flat(radii) + frac * (flat(jnp.roll(radii, -1, axis=-1)) - flat(radii))
     height = flat(clean) + frac * (flat(jnp.roll(clean, -1, axis=-1)) - flat(clean))
     contact = rings <= reach[..., None] + 1e-3 * step
-    return radius, height, contact, dropped | dropped_between
+    return radius, height, contact, dropped
 
 
 def _pads(
