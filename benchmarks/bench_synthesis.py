@@ -28,6 +28,7 @@ from vacgrasp_jax.data.synthesis import (
     _key_data,
     _records,
     _sample_unit,
+    label_on_host,
     load_objects,
     plan_units,
 )
@@ -87,7 +88,8 @@ def main() -> None:
             pick = _first_visible(np.asarray(visible), size)
             t2 = time.perf_counter()
             result = jax.block_until_ready(
-                synth._label(mesh, draw["object_pose"], *(draw[k][pick] for k in ("center", "approach", "roll")))
+                label_on_host(mesh, draw["object_pose"], *(draw[k][pick] for k in ("center", "approach", "roll")),
+                              gripper=config.gripper, settings=config.settings)
             )  # fmt: skip
             t3 = time.perf_counter()
             records = _records(unit, draw, pick[: unit.size], patches, camera_pose, result)

@@ -23,8 +23,9 @@ One unit (S-1.01 … S-1.06 and the simulation, per grasp):
      on faces turned away from it are not drawn; one whose contact point the camera does not see
      (its pixel's depth is not c's: occluded, or a crack) is replaced by the next: `_OVERSAMPLE`
      candidates per grasp are drawn, and the first visible ones are kept, in order.
-  4. Label: `grasp_quality` on the posed object (`label_grasps`); patch: the unit's one view
-     through `observation.observe_grasps`, which bins (`patches_from_points`) the points of the
+  4. Label: `grasp_quality` on the posed object (`label_grasps`, the grasps that overflow redone
+     on the host, as `grasp_quality` does); patch: the unit's one view through
+     `observation.observe_grasps`, which bins (`patches_from_points`) the points of the
      image window around c's pixel that can hold the pad's footprint (the whole cloud gives the
      same patch; the window only saves work). The noise level is traced: re-observing units at
      another σ_C (`evaluate.resynthesize`) runs the same compiled program.
@@ -70,7 +71,7 @@ from vacgrasp_jax.data.dataset import (
 )
 from vacgrasp_jax.geometry import frame_from_approach
 from vacgrasp_jax.sim.budget import with_budget
-from vacgrasp_jax.sim.quality import batch_quality
+from vacgrasp_jax.sim.quality import batch_quality, first_pass, redo_overflowing, with_fallback
 from vacgrasp_jax.types import Gripper, Mesh, Settings
 from vacgrasp_jax.world.camera import Camera, RenderSettings, look_at
 from vacgrasp_jax.world.meshes import (
@@ -93,6 +94,7 @@ __all__ = [
     "UnitPlan",
     "check_disk_space",
     "label_grasps",
+    "label_on_host",
     "load_objects",
     "plan_size",
     "plan_units",
@@ -533,7 +535,7 @@ def _observe_unit(
     return seen.patches, seen.visible, camera_pose, seen.overflow
 
 
-@functools.partial(jax.jit, static_argnames=("gripper", "settings"))
+@functools.partial(jax.jit, static_argnames=("gripper", "settings", "fallback"))
 def label_grasps(
     mesh: Mesh,
     pose: jax.Array,
@@ -543,10 +545,33 @@ def label_grasps(
     *,
     gripper: Gripper,
     settings: Settings,
+    fallback: bool = True,
 ):
     """The synthesis label program: `GraspResult` of grasps ((n, 3) centres and approaches,
-    (n,) rolls, WCS) on `mesh` posed by the (4, 4) `pose`, as the dataset's labels were made."""
-    return batch_quality(pose_mesh(mesh, pose), centers, approaches, rolls, gripper, settings)
+    (n,) rolls, WCS) on `mesh` posed by the (4, 4) `pose`, as the dataset's labels were made
+    (without `fallback`, overflowing grasps are only marked; see `label_on_host`)."""
+    return batch_quality(
+        pose_mesh(mesh, pose), centers, approaches, rolls, gripper, settings, fallback
+    )
+
+
+def _label_kernel(pose, gripper):
+    """`label_grasps` of one pose as a `with_fallback` kernel."""
+
+    def kernel(mesh, centers, approaches, rolls, settings, fallback):
+        return label_grasps(
+            mesh, pose, centers, approaches, rolls,
+            gripper=gripper, settings=settings, fallback=fallback,
+        )  # fmt: skip
+
+    return kernel
+
+
+def label_on_host(mesh, pose, centers, approaches, rolls, *, gripper, settings):
+    """`label_grasps` with the overflow fallback on the host (`quality.with_fallback`): the same
+    labels (to float round-off), from a program that holds one projection kernel, not two."""
+    kernel = _label_kernel(pose, gripper)
+    return with_fallback(kernel, mesh, (centers, approaches, rolls), settings)
 
 
 class Synthesizer:
@@ -585,9 +610,10 @@ class Synthesizer:
             _observe_unit, camera=self.camera, render=self.render, size=self.size,
             gripper=config.gripper,
         )  # fmt: skip
-        self._label = functools.partial(
-            label_grasps, gripper=config.gripper, settings=config.settings
-        )
+        # Labels: a first pass without a fallback (`quality.first_pass`), dispatched
+        # asynchronously, and the grasps that overflowed redone on the host when the unit is
+        # collected (`quality.redo_overflowing`): the programs of `label_on_host`.
+        self._label = functools.partial(label_grasps, gripper=config.gripper, fallback=False)
 
     # Host side.
 
@@ -641,11 +667,18 @@ class Synthesizer:
             pick = _first_visible(np.asarray(visible), size)
             chosen.append(pick)
             grasp = [put(draw[k][pick]) for k in ("center", "approach", "roll")]
-            labels.append(self._label(mesh, pose, *grasp) if label else _no_labels(size))
+            settings = first_pass(self.config.settings.for_mesh(self.meshes[object_id]))
+            result = self._label(mesh, pose, *grasp, settings=settings) if label else None
+            labels.append((grasp, result))
         out = []
-        for unit, draw, pick, (_, _, _, observed), result in zip(
+        for unit, draw, pick, (_, mesh, pose, observed), (grasp, result) in zip(
             units, draws, chosen, placed, labels
         ):
+            if label:
+                kernel = _label_kernel(pose, self.config.gripper)
+                result = redo_overflowing(kernel, mesh, grasp, self.config.settings, result)
+            else:
+                result = _no_labels(size)
             patches, visible, camera_pose, overflow = (np.asarray(x) for x in observed)
             n = unit.size
             pick = pick[:n]

@@ -66,7 +66,7 @@ from vacgrasp_jax.data.synthesis import (
     Synthesizer,
     Unit,
     UnitPlan,
-    label_grasps,
+    label_on_host,
     load_objects,
     plan_units,
 )
@@ -449,7 +449,7 @@ def quality_map(
     The object (default: the first test object) is posed as in its first test unit; contact
     points are the highest surface points under a `grid` × `grid` square lattice over its xy
     footprint; the approach is straight down, roll 0. q is the synthesis label program's on the
-    posed object (`synthesis.label_grasps`); q̂ comes from patches of one noisy top-down depth
+    posed object (`synthesis.label_on_host`); q̂ comes from patches of one noisy top-down depth
     image of the object on the dataset's table, cut by `observation.observe_grasps` with the
     dataset's camera, patch window and render budget (the function every synthesis unit observes
     through; the camera at the middle of `camera.distance` above the object's centre,
@@ -501,7 +501,7 @@ def quality_map(
         raise ValueError(f"map object {name!r}: no grid ray hits the object")
     approach = np.array([0.0, 0.0, -1.0], np.float32)
 
-    # Simulator: the dataset's own label program (`synthesis.label_grasps`, one unit per call),
+    # Simulator: the dataset's own label program (`synthesis.label_on_host`, one unit per call),
     # so the map's q is computed exactly as the labels were, and a process that synthesised
     # the dataset already holds its compiled executable.
     q_sim, quality_overflow = _simulate(config, meshes, object_id, pose, centers, approach)
@@ -590,7 +590,7 @@ def _simulate(
     mesh, pose = put(meshes[list(meshes)[object_id]]), put(np.asarray(pose, np.float32))
     q, overflow = [], []
     for i in range(0, m_pad, size):
-        result = label_grasps(
+        result = label_on_host(
             mesh, pose, put(centers[i : i + size]), put(approaches[i : i + size]), put(rolls),
             gripper=config.gripper, settings=config.settings,
         )  # fmt: skip

@@ -65,23 +65,34 @@ def _tracing(*trees) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(trees))
 
 
+def first_pass(settings: Settings) -> Settings:
+    """The settings of a first pass without a fallback of its own (`with_fallback`): programs
+    without one do not depend on `fallback_factor`, so they get it as 1 and settings that differ
+    only there share a compile."""
+    return dataclasses.replace(settings, fallback_factor=1)
+
+
 def with_fallback(kernel, mesh, grasps, settings, overflow=lambda r: r.overflow, first=None):
     """`kernel(mesh, *grasps, settings, fallback)` with the overflow fallback on the host.
 
-    The kernel runs at the limits of `settings` without a fallback of its own; the grasps that
-    overflowed, usually none or a few, are run again at `settings.fallback()` and put in place. So
-    the common program holds one projection kernel, not two, and compiles faster; the larger one
-    compiles only when some grasp needs it. Under tracing (the caller's `jit`, `grad`, …) the
-    fallback stays inside the program instead. Programs without a fallback do not depend on
-    `fallback_factor`, so they get it as 1: settings that differ only there share a compile.
+    The kernel runs at the limits of `settings` without a fallback of its own (`first_pass`);
+    the grasps that overflowed, usually none or a few, are run again at `settings.fallback()` and
+    put in place (`redo_overflowing`). So the common program holds one projection kernel, not
+    two, and compiles faster; the larger one compiles only when some grasp needs it. Under
+    tracing (the caller's `jit`, `grad`, …) the fallback stays inside the program instead.
     `first`, a kernel of the same signature, runs the first pass instead (e.g. `spread`).
     """
     settings = settings.for_mesh(mesh)
     if _tracing(mesh, grasps):
         return kernel(mesh, *grasps, settings, True)
-    result = (first or kernel)(
-        mesh, *grasps, dataclasses.replace(settings, fallback_factor=1), False
-    )
+    result = (first or kernel)(mesh, *grasps, first_pass(settings), False)
+    return redo_overflowing(kernel, mesh, grasps, settings, result, overflow)
+
+
+def redo_overflowing(kernel, mesh, grasps, settings, result, overflow=lambda r: r.overflow):
+    """`result`, a first pass of `kernel` over `grasps` (see `with_fallback`), with the grasps
+    that overflowed run again at `settings.fallback()`, in chunks of `REDO_CHUNK`."""
+    settings = settings.for_mesh(mesh)
     redo = np.flatnonzero(np.asarray(overflow(result)))
     if len(redo) and settings.fallback_factor > 1:
         larger = settings.fallback()
