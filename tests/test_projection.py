@@ -156,14 +156,16 @@ def test_following_faces_walks_the_surface_rays_would_sample(meshes):
     assert len(expected) >= 8
     r = jnp.full(height.shape, start)
     band = (jnp.full(height.shape, -GRIPPER.band_height), jnp.full(height.shape, 0.03))
-    r_end, _, walked, dropped = follow_faces(
+    # One program (eagerly, each of the walk's operations would compile on its own).
+    follow = jax.jit(follow_faces, static_argnames=("jump", "hops"))
+    r_end, _, walked, dropped = follow(
         profiles.faces,
         r,
         jnp.asarray(height),
         jnp.full(height.shape, end),
         band,
-        GRIPPER.link_step,
-        jnp.asarray(going),
+        jump=GRIPPER.link_step,
+        going=jnp.asarray(going),
         hops=400,
     )
     assert not np.any(dropped)
