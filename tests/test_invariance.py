@@ -167,7 +167,32 @@ def cliffs() -> dict:
         "edge": in_bucket(box()),
         "gap": in_bucket(gap),
         "crack": in_bucket(crack),
+        "terrace": in_bucket(terrace()),
     }
+
+
+def terrace() -> trimesh.Trimesh:
+    """A top at z = 20 mm that falls 0.5 mm along a ramp from x = 5.3 to 5.78 mm and then drops
+    1.9 mm at a wall (less than a link Δd): a surface the pad follows, whose ramp many of the
+    1 mm profile's spokes step over unseen (an open heightfield, faces up)."""
+    x = np.concatenate(
+        [np.linspace(-0.05, 0.005, 23), [0.0053, 0.00578], np.linspace(0.006, 0.05, 23)]
+    )
+    z = np.where(
+        x <= 0.0053, 0.02, np.where(x <= 0.00578, 0.02 - 0.0005 * (x - 0.0053) / 0.00048, 0.0176)
+    )
+    wall = int(np.flatnonzero(x == 0.00578)[0])
+    x = np.insert(x, wall + 1, x[wall])  # the wall: the same x twice, the top and the foot
+    z = np.insert(z, wall + 1, 0.0176)
+    y = np.linspace(-0.05, 0.05, 21)
+    vertices = np.array([(xi, yj, zi) for xi, zi in zip(x, z) for yj in y])
+    n = len(y)
+    faces = []
+    for i in range(len(x) - 1):
+        for j in range(n - 1):
+            a, b, c, d = i * n + j, (i + 1) * n + j, (i + 1) * n + j + 1, i * n + j + 1
+            faces += [(a, b, c), (a, c, d)]  # counter-clockwise seen from +z: faces up
+    return trimesh.Trimesh(vertices, np.array(faces), process=False)
 
 
 def disk_fraction(a: float, r: float = DEFAULT.pad_radius) -> float:
@@ -208,6 +233,18 @@ def test_a_crack_is_bridged(cliffs):
     for gripper, settings, least in ((DEFAULT, Settings(), 0.98), (FINE, FINE_SETTINGS, 0.94)):
         share = run(cliffs["crack"], grasp, gripper, settings).contact_area[0] / full
         assert share > least, (gripper.profile_step, share)
+
+
+def test_a_drop_under_a_link_behind_an_unseen_ramp_is_followed(cliffs):
+    """The terrace's drop of 1.9 mm, after a 0.5 mm ramp: no cliff at either profile step. At
+    1 mm many spokes step from the top straight to the foot (2.4 mm, more than Δd, across faces
+    no sample saw): the faces walked from sample to sample find the ramp and the drop under Δd."""
+    full = run(cliffs["edge"], [(np.array([0.0, 0.0, 0.02]), DOWN)]).contact_area[0]
+    grasp = [(np.array([0.0, 0.0, 0.02]), DOWN)]
+    shares = []
+    for gripper, settings in ((DEFAULT, Settings()), (FINE, FINE_SETTINGS)):
+        shares.append(run(cliffs["terrace"], grasp, gripper, settings).contact_area[0] / full)
+    assert min(shares) > 0.95 and abs(shares[0] - shares[1]) < 0.02, shares
 
 
 ROLLS = np.radians(np.arange(0, 360, 30.0))
@@ -337,17 +374,12 @@ def _arrays(mesh):
     return triangles, np.arange(len(triangles)).reshape(-1, 3)
 
 
-# Measured with `benchmarks/bench_convergence.py` (same grasps): the fixture meshes whose 95th
-# percentile of |Δq| is within the issue's 0.01. The clamp, plate, mug, power drill and tomato
-# soup can are not yet (0.010–0.033, README).
-CONVERGED_P95 = ("003_cracker_box", "013_apple", "048_hammer")
-
-
+# Measured with `benchmarks/bench_convergence.py` (same grasps): 95th percentiles of |Δq|
+# 0.0004–0.0065 on the eight (README).
 @pytest.mark.slow  # ~3 min: two profile steps on eight 3k-face scans
 def test_quality_converges_on_the_ycb_fixture_scans(ycb_fixture_dir):
     """96 random grasps within 20° of the normal per fixture mesh, the default 1 mm profile against
-    0.25 mm: median |Δq| ≤ 0.001 on every mesh, 95th percentile ≤ 0.01 on those of
-    `CONVERGED_P95`."""
+    0.25 mm: median |Δq| ≤ 0.001 and 95th percentile ≤ 0.01 on every mesh."""
     import dataclasses
 
     from vacgrasp_jax.world.meshes import load_folder, to_trimesh
@@ -366,5 +398,4 @@ def test_quality_converges_on_the_ycb_fixture_scans(ycb_fixture_dir):
         assert not np.any(coarse.overflow) and not np.any(fine.overflow), name
         delta = np.abs(np.asarray(coarse.q) - np.asarray(fine.q))
         assert np.median(delta) <= 1e-3, (name, np.median(delta))
-        if name in CONVERGED_P95:
-            assert np.percentile(delta, 95) <= 0.01, (name, np.percentile(delta, 95))
+        assert np.percentile(delta, 95) <= 0.01, (name, np.percentile(delta, 95))

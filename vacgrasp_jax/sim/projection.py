@@ -24,11 +24,13 @@ For one grasp, in the gripper frame (GCS: origin at the contact point, +z the ap
    of that spoke, at the first profile sample that has no hit, leaves the band, or is a cliff: a jump
    between neighbouring samples that the hit faces' slopes do not explain by more than a link Δd
    (7), measured between the faces themselves where the face hit at one sample meets the face
-   hit at the next. Past the last sample in contact the surface's own faces are followed
-   (`follow_faces`) to where they end, jump, or leave the band, and between samples the profile
-   runs through the points where each sample's face leaves or enters the spoke, so arc lengths
-   converge as the profile step shrinks (see `walk_spokes`). Misses across a crack of the scan
-   (hit faces less than `_CRACK` apart along the spoke) do not end contact.
+   hit at the next; where that answer rests on faces no sample saw (the first such step on a
+   spoke), the faces are walked from the one sample to the next instead (`follow_faces`). Past
+   the last sample in contact the surface's own faces are followed to where they end, jump, or
+   leave the band, and between samples the profile runs through the points where each sample's
+   face leaves or enters the spoke, so arc lengths converge as the profile step shrinks (see
+   `walk_spokes`). Misses across a crack of the scan (hit faces less than `_CRACK` apart along
+   the spoke) do not end contact.
 4. Walking. Ring k sits on the profile at the arc length it has at rest (the pad does not stretch,
    (4)), so Reg.V ends exactly at arc length r_v; radial increments are then ≥ 0 (6) and links are
    ≤ the ring step ≤ Δd (7) by construction, and the projection stays within r ≤ r_G (3). A vertex
@@ -613,14 +615,23 @@ def walk_spokes(
     low = gap * jnp.minimum(slope_min[..., :-1], slope_min[..., 1:])
     high = gap * jnp.maximum(slope_max[..., :-1], slope_max[..., 1:])
     smooth = (rise >= low - tol) & (rise <= high + tol)
-    # Where the test passes only by the slopes' allowance (faces unseen between, and more rise
-    # than Δd), the first such step on each spoke is walked face by face (`follow_faces`): the
-    # surface is continuous there only if the walk gets from the one face to the other.
-    allowed = smooth & (gap > 1e-3 * step) & (jnp.abs(rise) > tol)
-    allowed = jax.lax.stop_gradient(allowed & single[..., :-1] & single[..., 1:])
-    first = jnp.argmax(allowed, axis=-1)[..., None]
-    some = jnp.any(allowed, axis=-1)
-    bridgeable = jnp.concatenate([jnp.ones_like(h0, bool), smooth], axis=-1)
+    # Where the test's answer rests on faces no sample saw — it passes only by the slopes'
+    # allowance (faces unseen between, and more rise than Δd), or it fails across unseen faces or
+    # across faces that overlap along the spoke (a fold: near its entry the next sample's face
+    # is hidden under this one's) — the first such step on each spoke is walked face by face
+    # from the one sample to the next (`follow_faces`): the surface is continuous there exactly
+    # when the walk gets there.
+    seen = profiles.hits & in_band
+    seen = seen[..., :-1] & seen[..., 1:]
+    unseen = gap > 1e-3 * step
+    allowed = smooth & unseen & (jnp.abs(rise) > tol) & single[..., :-1] & single[..., 1:]
+    folded = profiles.entries[..., 1:] < profiles.exits[..., :-1] - 1e-3 * step
+    doubtful = jax.lax.stop_gradient(seen & (allowed | (~smooth & (unseen | folded))))
+    first = jnp.argmax(doubtful, axis=-1)[..., None]
+    some = jnp.any(doubtful, axis=-1)
+    # Contact as far as it would go were that step smooth (where the end walk may start).
+    bridged = smooth | (some[..., None] & (index[:-1] == first))
+    bridgeable = jnp.concatenate([jnp.ones_like(h0, bool), bridged], axis=-1)
     on_surface = jnp.cumprod(in_band & bridgeable, axis=-1).astype(bool)
 
     # Between the last sample in contact, k, and the next one the surface goes on: to a box's
@@ -642,11 +653,12 @@ def walk_spokes(
     band = jax.lax.stop_gradient(
         (h0[..., 0] - gripper.band_height, h0[..., 0] + gripper.band_height)
     )
-    out_f, h_out_f, into_f, h_into_f = jax.lax.stop_gradient(
-        tuple(take(x, first) for x in (out, h_out, into, h_into))
+    nxt = jnp.minimum(first + 1, n_profile - 1)
+    r_from, h_from, r_next, h_next = jax.lax.stop_gradient(
+        (rest[first[..., 0]], take(heights, first), rest[nxt[..., 0]], take(heights, nxt))
     )
-    r_to, z_to, _ = _walk_faces(listed, out_f, h_out_f, into_f, band, tol, some, _HOPS)
-    broken = some & ((r_to < into_f - 1e-6) | (jnp.abs(z_to - h_into_f) > tol))
+    r_to, z_to, _ = _walk_faces(listed, r_from, h_from, r_next, band, tol, some, _HOPS)
+    broken = some & ((r_to < r_next - 1e-6) | (jnp.abs(z_to - h_next) > tol))
     on_surface = on_surface & ~(broken[..., None] & (index > first))
 
     n_on = jnp.sum(on_surface, axis=-1)
