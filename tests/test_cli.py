@@ -95,6 +95,7 @@ def test_quality_text_and_json(capsys):
     assert len(info["wrench"]) == 4
 
 
+@pytest.mark.slow  # ~8 s, a reference program of its own; test_reference checks the solver
 def test_quality_clarabel_matches_jax(capsys):
     pytest.importorskip("vacgrasp_jax.sim.reference")
     code, out, err = run(capsys, "quality", "cube", *POSE, "--solver", "clarabel", "--json")

@@ -363,6 +363,7 @@ def test_jit_equals_no_jit(eight_grasps):
     np.testing.assert_allclose(eager.q, jitted.q, atol=1e-4)
 
 
+@pytest.mark.slow  # ~12 s: arguments placed on a device compile a program of their own
 def test_spread_parts_are_the_one_device_results(box):
     """`spread` over two devices (here the one device twice: the split, the placement and the
     gathering, in the shared 32-grasp program) gives the unsplit batch's results, bit for bit."""

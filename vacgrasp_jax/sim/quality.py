@@ -268,7 +268,7 @@ def grasp_details(
     settings = settings.for_mesh(mesh)
     if _tracing(mesh, grasp):
         return _details_jit(mesh, *grasp, gripper, settings, fallback=True)
-    details = _details_jit(mesh, *grasp, gripper, settings, fallback=False)
+    details = _details_jit(mesh, *grasp, gripper, first_pass(settings), fallback=False)
     if bool(details.result.overflow) and settings.fallback_factor > 1:
         details = _details_jit(mesh, *grasp, gripper, settings.fallback(), fallback=False)
     return details
