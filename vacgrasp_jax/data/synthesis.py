@@ -663,11 +663,11 @@ class Synthesizer:
             )  # fmt: skip
             placed.append((put, mesh, pose, observed))
         chosen, labels = [], []
+        settings = first_pass(self.config.settings.for_mesh(self.meshes[object_id]))
         for draw, (put, mesh, pose, (_, visible, _, _)) in zip(draws, placed):
             pick = _first_visible(np.asarray(visible), size)
             chosen.append(pick)
             grasp = [put(draw[k][pick]) for k in ("center", "approach", "roll")]
-            settings = first_pass(self.config.settings.for_mesh(self.meshes[object_id]))
             result = self._label(mesh, pose, *grasp, settings=settings) if label else None
             labels.append((grasp, result))
         out = []
