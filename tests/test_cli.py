@@ -65,15 +65,17 @@ def test_objects_json(capsys):
 
 
 def test_module_entry_point():
+    """`python -m vacgrasp_jax` is the command line (its commands are tested in-process; `objects`
+    here spent ~8 s measuring every object's list sizes in a fresh process)."""
     proc = subprocess.run(
-        [sys.executable, "-m", "vacgrasp_jax", "objects"],
+        [sys.executable, "-m", "vacgrasp_jax", "--help"],
         cwd=REPO,
         capture_output=True,
         text=True,
         timeout=120,
     )
     assert proc.returncode == 0, proc.stderr
-    assert "cube" in proc.stdout
+    assert proc.stdout.startswith("usage: vacgrasp ") and "synthesize" in proc.stdout
 
 
 # --- quality ---------------------------------------------------------------------------------------
