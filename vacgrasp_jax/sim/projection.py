@@ -215,6 +215,18 @@ def _clip_spoke(corners, ux, uy, length, tol=None):
     return t_min, t_max, outside
 
 
+def _gradient_along(coords, ux, uy):
+    """A face's gradient (dz/dx, dz/dy) from its nine GCS vertex coordinates, and its slope dz/dr
+    along the spoke direction (ux, uy), clipped to ±`_MAX_SLOPE` (faces seen almost edge-on)."""
+    ax, ay, az, bx, by, bz, cx, cy, cz = coords
+    twice_area = _cross2(bx - ax, by - ay, cx - ax, cy - ay)
+    inv = 1.0 / jnp.where(twice_area != 0, twice_area, 1.0)
+    grad_x = _cross2(bz - az, by - ay, cz - az, cy - ay) * inv
+    grad_y = _cross2(bx - ax, bz - az, cx - ax, cz - az) * inv
+    slope = jnp.clip(grad_x * ux + grad_y * uy, -_MAX_SLOPE, _MAX_SLOPE)
+    return grad_x, grad_y, slope
+
+
 def _rows_in_gcs(rows: jax.Array, centers: jax.Array, frames: jax.Array):
     """The nine GCS vertex coordinates (a_x, a_y, a_z, b_x, …, c_z), each (B, k), of the faces
     whose WCS vertices are `rows` (B, k, 9)."""
@@ -388,13 +400,11 @@ def surface_profiles(
     # The slope along the spoke, dz/dr, of the face(s) that gave each sample its height (both
     # faces where a sample lies on their shared edge), for the cliff test of `walk_spokes`.
     # Bookkeeping for a boolean test: no gradients.
-    a_x, a_y, a_z, b_x, b_y, b_z, c_x, c_y, c_z, z, twice_area = jax.lax.stop_gradient(
-        (a_x, a_y, a_z, b_x, b_y, b_z, c_x, c_y, c_z, z, twice_area)
+    a_x, a_y, a_z, b_x, b_y, b_z, c_x, c_y, c_z, z = jax.lax.stop_gradient(
+        (a_x, a_y, a_z, b_x, b_y, b_z, c_x, c_y, c_z, z)
     )
-    inv = 1.0 / jnp.where(twice_area != 0, twice_area, 1.0)
-    grad_x = _cross2(b_z - a_z, b_y - a_y, c_z - a_z, c_y - a_y) * inv
-    grad_y = _cross2(b_x - a_x, b_z - a_z, c_x - a_x, c_z - a_z) * inv
-    slope = jnp.clip(grad_x * cos[spoke] + grad_y * sin[spoke], -_MAX_SLOPE, _MAX_SLOPE)
+    coords = (a_x, a_y, a_z, b_x, b_y, b_z, c_x, c_y, c_z)
+    _, _, slope = _gradient_along(coords, cos[spoke], sin[spoke])
     lowest = hit.reshape(-1) & (z.reshape(-1) == jax.lax.stop_gradient(heights)[cell])
     winner = jnp.where(lowest, cell, b * cells)
     # Where each face enters and leaves the spoke (the crossings' clip, exact), around the sample.
@@ -453,16 +463,11 @@ def _faces_ahead(faces: FacesAlong, spans) -> tuple[_Listed, jax.Array]:
     )
     entry = jnp.where(listed, entry, NO_HIT)
     # Each face's height along its spoke: z0 + slope · (t − entry).
-    ax, ay, az, bx, by, bz, cx, cy, cz = _faces_in_gcs(
-        faces.triangles, face, faces.centers, faces.frames
-    )
-    inv = _cross2(bx - ax, by - ay, cx - ax, cy - ay)
-    inv = 1.0 / jnp.where(inv != 0, inv, 1.0)
-    grad_x = _cross2(bz - az, by - ay, cz - az, cy - ay) * inv
-    grad_y = _cross2(bx - ax, bz - az, cx - ax, cz - az) * inv
+    coords = _faces_in_gcs(faces.triangles, face, faces.centers, faces.frames)
+    ax, ay, az = coords[:3]
     angle = spoke.astype(ax.dtype) * (2 * math.pi / n_spokes)
     ux, uy = jnp.cos(angle), jnp.sin(angle)
-    slope = jnp.clip(grad_x * ux + grad_y * uy, -_MAX_SLOPE, _MAX_SLOPE)
+    grad_x, grad_y, slope = _gradient_along(coords, ux, uy)
     z0 = az + grad_x * (entry * ux - ax) + grad_y * (entry * uy - ay)
     rows = n_spokes * jnp.arange(b, dtype=spoke.dtype)[:, None]
     listed = _Listed(*(x.reshape(-1) for x in (entry, exit_, z0, slope, spoke + rows)))
@@ -643,19 +648,19 @@ def walk_spokes(
     # profile point, reached along the faces' polyline, whose arc length is walked exactly.
     # The faces both walks may meet are listed once: those of the doubtful step's segment, and
     # of the segment after the last sample in contact (k = the step's start, where it breaks).
+    nxt = jnp.minimum(first + 1, n_profile - 1)
+    r_from, h_from, r_next, h_next = jax.lax.stop_gradient(
+        (rest[first[..., 0]], take(heights, first), rest[nxt[..., 0]], take(heights, nxt))
+    )
     n_seen = jnp.sum(on_surface, axis=-1)
     k_seen = jnp.maximum(n_seen - 1, 0)
     spans = [
-        (rest[first[..., 0]], rest[jnp.minimum(first[..., 0] + 1, n_profile - 1)], some),
+        (r_from, r_next, some),
         (rest[k_seen], rest[k_seen] + step, (n_seen >= 1) & (n_seen < n_profile)),
     ]
     listed, dropped = _faces_ahead(profiles.faces, jax.lax.stop_gradient(spans))
     band = jax.lax.stop_gradient(
         (h0[..., 0] - gripper.band_height, h0[..., 0] + gripper.band_height)
-    )
-    nxt = jnp.minimum(first + 1, n_profile - 1)
-    r_from, h_from, r_next, h_next = jax.lax.stop_gradient(
-        (rest[first[..., 0]], take(heights, first), rest[nxt[..., 0]], take(heights, nxt))
     )
     r_to, z_to, _ = _walk_faces(listed, r_from, h_from, r_next, band, tol, some, _HOPS)
     broken = some & ((r_to < r_next - 1e-6) | (jnp.abs(z_to - h_next) > tol))
