@@ -610,10 +610,6 @@ class Synthesizer:
             _observe_unit, camera=self.camera, render=self.render, size=self.size,
             gripper=config.gripper,
         )  # fmt: skip
-        # Labels: a first pass without a fallback (`quality.first_pass`), dispatched
-        # asynchronously, and the grasps that overflowed redone on the host when the unit is
-        # collected (`quality.redo_overflowing`): the programs of `label_on_host`.
-        self._label = functools.partial(label_grasps, gripper=config.gripper, fallback=False)
 
     # Host side.
 
@@ -662,21 +658,24 @@ class Synthesizer:
                 put(draw["approach"]), put(draw["roll"]), put(_key_data(unit.seed)),
             )  # fmt: skip
             placed.append((put, mesh, pose, observed))
+        # Labels, the programs of `label_on_host`: every unit's first pass (`quality.first_pass`)
+        # dispatched before any is awaited, the grasps that overflowed redone when the unit is
+        # collected (`quality.redo_overflowing`).
         chosen, labels = [], []
-        settings = first_pass(self.config.settings.for_mesh(self.meshes[object_id]))
+        settings = self.config.settings.for_mesh(self.meshes[object_id])
         for draw, (put, mesh, pose, (_, visible, _, _)) in zip(draws, placed):
             pick = _first_visible(np.asarray(visible), size)
             chosen.append(pick)
             grasp = [put(draw[k][pick]) for k in ("center", "approach", "roll")]
-            result = self._label(mesh, pose, *grasp, settings=settings) if label else None
-            labels.append((grasp, result))
+            kernel = _label_kernel(pose, self.config.gripper)
+            result = kernel(mesh, *grasp, first_pass(settings), False) if label else None
+            labels.append((kernel, grasp, result))
         out = []
-        for unit, draw, pick, (_, mesh, pose, observed), (grasp, result) in zip(
+        for unit, draw, pick, (_, mesh, _, observed), (kernel, grasp, result) in zip(
             units, draws, chosen, placed, labels
         ):
             if label:
-                kernel = _label_kernel(pose, self.config.gripper)
-                result = redo_overflowing(kernel, mesh, grasp, self.config.settings, result)
+                result = redo_overflowing(kernel, mesh, grasp, settings, result)
             else:
                 result = _no_labels(size)
             patches, visible, camera_pose, overflow = (np.asarray(x) for x in observed)
