@@ -644,11 +644,17 @@ def stages(args) -> None:
 
     def profiles(mesh, c, a, r):
         frames = jax.vmap(frame_from_approach)(a, r)
-        return surface_profiles(mesh, c, frames, gripper, settings)
+        profile = surface_profiles(mesh, c, frames, gripper, settings)
+        if isinstance(profile, tuple) or not hasattr(profile, "faces"):
+            return profile
+        # The mesh's triangles ride along unbatched: dropped here, given back in `walk`.
+        return profile.replace(faces=profile.faces.replace(triangles=None))
 
     def walk(mesh, profile):
         if isinstance(profile, tuple):  # (heights, hits, overflow), as at 74d5f7b
             return jax.vmap(walk_spokes, in_axes=(0, 0, None))(*profile[:2], gripper)
+        if hasattr(profile, "faces"):
+            profile = profile.replace(faces=profile.faces.replace(triangles=mesh.triangles))
         return walk_spokes(profile, gripper)  # batched since the walk follows faces
 
     def pads(mesh, c, a, r):

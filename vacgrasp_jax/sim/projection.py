@@ -480,6 +480,7 @@ def _walk_faces(listed: _Listed, start, height, limit, band, jump, going, hops):
     entry, exit_, z0, slope, cell = listed.entry, listed.exit, listed.z0, listed.slope, listed.cell
     low, high = band
     eps = 1e-6
+    order = jnp.arange(cell.shape[0], dtype=jnp.int32)
 
     def hop(state):
         n, r, z, arc, going = state
@@ -489,10 +490,10 @@ def _walk_faces(listed: _Listed, start, height, limit, band, jump, going, hops):
         key = jnp.where(covers, here + slope * eps, NO_HIT)  # the lower envelope beyond r
         best = jnp.full(b * n_spokes, NO_HIT, r.dtype).at[cell].min(key)
         winner = jnp.where(covers & (key == best[cell]), cell, b * n_spokes)
-        columns = jnp.stack([here, slope, -exit_], 1)
-        picked = jnp.full((b * n_spokes, 3), NO_HIT, r.dtype).at[winner].min(columns, mode="drop")
-        here, slope_w, out = (picked[:, i].reshape(b, n_spokes) for i in range(3))
-        out = -out
+        # The lowest face's entry (the last listed, where faces tie), gathered from the list.
+        pick = jnp.full(b * n_spokes, -1, jnp.int32).at[winner].max(order, mode="drop")
+        pick = jnp.maximum(pick, 0).reshape(b, n_spokes)
+        here, slope_w, out = here[pick], slope[pick], exit_[pick]
         step_in = going & (best.reshape(b, n_spokes) < NO_HIT) & (jnp.abs(here - z) <= jump)
         step_in = step_in & (here >= low) & (here <= high)
         to = jnp.minimum(out, limit)
@@ -565,8 +566,10 @@ def walk_spokes(
     # (the gap measured from face to face, not between samples, so the same at every δ), across
     # which the profile is smooth (the cliff test below, over the gap), are bridged by the chord.
     index = jnp.arange(n_profile)
-    prev_hit = jax.lax.cummax(jnp.where(hits, index, -1), axis=2)
-    next_hit = jax.lax.cummin(jnp.where(hits, index, n_profile), axis=2, reverse=True)
+    prev_hit = jax.lax.associative_scan(jnp.maximum, jnp.where(hits, index, -1), axis=2)
+    next_hit = jax.lax.associative_scan(
+        jnp.minimum, jnp.where(hits, index, n_profile), axis=2, reverse=True
+    )
     kb, ka = jnp.maximum(prev_hit, 0), jnp.minimum(next_hit, n_profile - 1)
     h_b = at(heights, kb)
     rise, span = at(heights, ka) - h_b, rest[ka] - rest[kb]
