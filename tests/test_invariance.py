@@ -168,7 +168,34 @@ def cliffs() -> dict:
         "gap": in_bucket(gap),
         "crack": in_bucket(crack),
         "terrace": in_bucket(terrace()),
+        "strips": in_bucket(strips()),
     }
+
+
+def _sheet(x: np.ndarray, z=None) -> trimesh.Trimesh:
+    """An open heightfield over the columns `x` × 21 rows y ∈ [−50, 50] mm, faces up, at heights
+    `z` (per column; 20 mm where not given)."""
+    z = np.full(len(x), 0.02) if z is None else z
+    y = np.linspace(-0.05, 0.05, 21)
+    vertices = np.array([(xi, yj, zi) for xi, zi in zip(x, z) for yj in y])
+    n = len(y)
+    faces = []
+    for i in range(len(x) - 1):
+        for j in range(n - 1):
+            a, b, c, d = i * n + j, (i + 1) * n + j, (i + 1) * n + j + 1, i * n + j + 1
+            faces += [(a, b, c), (a, c, d)]  # counter-clockwise seen from +z: faces up
+    return trimesh.Trimesh(vertices, np.array(faces), process=False)
+
+
+def strips() -> trimesh.Trimesh:
+    """A top at z = 20 mm with a crack 0.4 mm wide along y at x = 5.3 mm, between strips of faces
+    0.3 mm wide: a 1 mm profile sample falling into the crack hits faces up to ~1.8 mm apart,
+    which alone do not tell a crack from a gap."""
+    x0, width = 0.0053, 0.0004
+    left = np.concatenate([np.linspace(-0.05, 0.002, 27), np.arange(0.0023, x0, 0.0003), [x0]])
+    right = x0 + width + np.arange(0, 0.003, 0.0003)
+    right = np.concatenate([right, np.linspace(x0 + width + 0.003, 0.05, 24)])
+    return trimesh.util.concatenate([_sheet(left), _sheet(right)])
 
 
 def terrace() -> trimesh.Trimesh:
@@ -184,15 +211,7 @@ def terrace() -> trimesh.Trimesh:
     wall = int(np.flatnonzero(x == 0.00578)[0])
     x = np.insert(x, wall + 1, x[wall])  # the wall: the same x twice, the top and the foot
     z = np.insert(z, wall + 1, 0.0176)
-    y = np.linspace(-0.05, 0.05, 21)
-    vertices = np.array([(xi, yj, zi) for xi, zi in zip(x, z) for yj in y])
-    n = len(y)
-    faces = []
-    for i in range(len(x) - 1):
-        for j in range(n - 1):
-            a, b, c, d = i * n + j, (i + 1) * n + j, (i + 1) * n + j + 1, i * n + j + 1
-            faces += [(a, b, c), (a, c, d)]  # counter-clockwise seen from +z: faces up
-    return trimesh.Trimesh(vertices, np.array(faces), process=False)
+    return _sheet(x, z)
 
 
 def disk_fraction(a: float, r: float = DEFAULT.pad_radius) -> float:
@@ -227,12 +246,32 @@ def test_a_crack_is_bridged(cliffs):
     crack do not end contact (without the rule 84% of the pad is in contact at the default step;
     the 4 mm gap above stays a gap). The crack is measured along each spoke, where it is
     0.2 mm / cos θ wide: the spokes within 24° of its direction see more than 0.5 mm and stop
-    there when a sample falls in, which the finer profile's samples do more often."""
+    there, at either profile step: where no sample falls in, the faces are walked across the
+    unseen part (longer than a crack), so both steps give the same contact."""
     full = run(cliffs["edge"], [(np.array([0.0, 0.0, 0.02]), DOWN)]).contact_area[0]
     grasp = [(np.array([-0.005, 0.0, 0.02]), DOWN)]
-    for gripper, settings, least in ((DEFAULT, Settings(), 0.98), (FINE, FINE_SETTINGS, 0.94)):
+    shares = []
+    for gripper, settings in ((DEFAULT, Settings()), (FINE, FINE_SETTINGS)):
         share = run(cliffs["crack"], grasp, gripper, settings).contact_area[0] / full
-        assert share > least, (gripper.profile_step, share)
+        assert share > 0.94, (gripper.profile_step, share)
+        shares.append(share)
+    assert abs(shares[0] - shares[1]) < 0.005, shares
+
+
+def test_a_crack_between_unsampled_faces_is_walked_across(cliffs):
+    """The strips' 0.4 mm crack: where a 1 mm sample falls into it, the faces it and its
+    neighbours hit lie farther apart than a crack, and the faces between are walked across it;
+    the spokes within 37° of the x axis (a crack of at most 0.5 mm along them) bridge it, the
+    others stop there, at either profile step alike (without the walk: 0.69 of the pad at 1 mm,
+    0.74 at 0.25 mm)."""
+    full = run(cliffs["edge"], [(np.array([0.0, 0.0, 0.02]), DOWN)]).contact_area[0]
+    grasp = [(np.array([0.0, 0.0, 0.02]), DOWN)]
+    shares = [
+        run(cliffs["strips"], grasp, gripper, settings).contact_area[0] / full
+        for gripper, settings in ((DEFAULT, Settings()), (FINE, FINE_SETTINGS))
+    ]
+    assert min(shares) > 0.76, shares
+    assert abs(shares[0] - shares[1]) < 0.005, shares
 
 
 def test_a_drop_under_a_link_behind_an_unseen_ramp_is_followed(cliffs):

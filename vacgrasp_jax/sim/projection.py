@@ -24,13 +24,15 @@ For one grasp, in the gripper frame (GCS: origin at the contact point, +z the ap
    of that spoke, at the first profile sample that has no hit, leaves the band, or is a cliff: a jump
    between neighbouring samples that the hit faces' slopes do not explain by more than a link Δd
    (7), measured between the faces themselves where the face hit at one sample meets the face
-   hit at the next; where that answer rests on faces no sample saw (the first such step on a
-   spoke), the faces are walked from the one sample to the next instead (`follow_faces`). Past
+   hit at the next; where that answer rests on faces no sample saw (the first step on a spoke
+   that the test passes that way, and the first it fails that way), the faces are walked from
+   the one sample to the next instead (`follow_faces`, which crosses cracks). Past
    the last sample in contact the surface's own faces are followed to where they end, jump, or
    leave the band, and between samples the profile runs through the points where each sample's
    face leaves or enters the spoke, so arc lengths converge as the profile step shrinks (see
-   `walk_spokes`). Misses across a crack of the scan (hit faces less than `_CRACK` apart along
-   the spoke) do not end contact.
+   `walk_spokes`). Misses across a crack of the scan (faces less than `_CRACK` apart along the
+   spoke: the hit faces, or the faces walked across the gap) do not end contact, and a part no
+   sample saw that is longer than a crack is walked, as a hole may hide there.
 4. Walking. Ring k sits on the profile at the arc length it has at rest (the pad does not stretch,
    (4)), so Reg.V ends exactly at arc length r_v; radial increments are then ≥ 0 (6) and links are
    ≤ the ring step ≤ Δd (7) by construction, and the projection stays within r ≤ r_G (3). A vertex
@@ -78,6 +80,8 @@ _MAX_SLOPE = 1e4
 # A miss between two hit faces less than this far apart along the spoke [m] is a crack of the scan
 # (faces that do not quite meet, slivers seen edge-on), not a gap: the profile bridges it.
 _CRACK = 0.5e-3
+# Face-walk keys at or above this rank faces beyond a crack (below: heights of faces that cover).
+_ACROSS = 1.0
 # How many faces `follow_faces` follows past the last profile sample in contact (a silhouette of
 # a fine scan can take a dozen within one profile step).
 _HOPS = 16
@@ -449,15 +453,16 @@ class _Listed:
 
 def _faces_ahead(faces: FacesAlong, spans) -> tuple[_Listed, jax.Array]:
     """The crossings that overlap one of the `spans` (lo, hi, going), (B, n_spokes) each: those
-    on a spoke `going` that meet its part [lo, hi]. Listed in order, into a list a quarter as long
-    as the crossings' (a walk needs at most ~520 of 2,048–8,192 on the YCB meshes), and moved into
-    GCS. Returns them and (B,) whether some did not fit."""
+    on a spoke `going` that meet its part [lo, hi]. Listed in order, into a list a third as long
+    as the crossings' (the walks of a grasp need at most ~1,800 of 2,048–8,192 on the YCB bench
+    meshes, ~1,200 at the 99th percentile of the densest), and moved into GCS. Returns them and
+    (B,) whether some did not fit."""
     b, n_spokes = spans[0][0].shape
     ahead = False
     for lo, hi, going in spans:
         lo_c, hi_c, going_c = (_rows(x, faces.spoke) for x in (lo, hi, going))
         ahead = ahead | (going_c & (faces.entry <= hi_c) & (faces.exit > lo_c))
-    idx, listed, n_ahead = _compact(ahead, max(faces.spoke.shape[1] // 4, 16))
+    idx, listed, n_ahead = _compact(ahead, max(faces.spoke.shape[1] // 3, 16))
     entry, exit_, spoke, face = (
         _rows(x, idx) for x in (faces.entry, faces.exit, faces.spoke, faces.face)
     )
@@ -486,23 +491,30 @@ def _walk_faces(listed: _Listed, start, height, limit, band, jump, going, hops):
         n, r, z, arc, going = state
         r_c = r.reshape(-1)[cell]
         covers = (entry <= r_c + eps) & (exit_ > r_c + eps)
-        here = z0 + slope * (r_c - entry)
+        # Where no face covers r (a crack of the scan), the nearest face entering within `_CRACK`;
+        # keys above `_ACROSS` rank those by their entry, below every face that covers r.
+        across = (entry > r_c + eps) & (entry <= r_c + _CRACK)
+        here = z0 + slope * (jnp.maximum(r_c, entry) - entry)
         key = jnp.where(covers, here + slope * eps, NO_HIT)  # the lower envelope beyond r
+        key = jnp.where(across & ~covers, _ACROSS + (entry - r_c), key)
         best = jnp.full(b * n_spokes, NO_HIT, r.dtype).at[cell].min(key)
-        winner = jnp.where(covers & (key == best[cell]), cell, b * n_spokes)
+        winner = jnp.where((key < NO_HIT) & (key == best[cell]), cell, b * n_spokes)
         # The lowest face's entry (the last listed, where faces tie), gathered from the list.
         pick = jnp.full(b * n_spokes, -1, jnp.int32).at[winner].max(order, mode="drop")
         pick = jnp.maximum(pick, 0).reshape(b, n_spokes)
         here, slope_w, out = here[pick], slope[pick], exit_[pick]
-        step_in = going & (best.reshape(b, n_spokes) < NO_HIT) & (jnp.abs(here - z) <= jump)
+        best = best.reshape(b, n_spokes)
+        r_in = jnp.where(best >= _ACROSS, entry[pick], r)  # past the crack, if one is crossed
+        step_in = going & (best < NO_HIT) & (jnp.abs(here - z) <= jump) & (r_in < limit)
         step_in = step_in & (here >= low) & (here <= high)
         to = jnp.minimum(out, limit)
-        z_to = here + slope_w * (to - r)
+        z_to = here + slope_w * (to - r_in)
         leaves = (z_to < low) | (z_to > high)
         bound = jnp.where(z_to > high, high, low)
-        to = jnp.where(leaves, r + (bound - here) / jnp.where(slope_w != 0, slope_w, 1.0), to)
+        to = jnp.where(leaves, r_in + (bound - here) / jnp.where(slope_w != 0, slope_w, 1.0), to)
         z_to = jnp.where(leaves, bound, z_to)
-        walked = jnp.sqrt((to - r) ** 2 + (z_to - here) ** 2) + jnp.abs(here - z)
+        walked = jnp.sqrt((to - r_in) ** 2 + (z_to - here) ** 2)
+        walked = walked + jnp.sqrt((r_in - r) ** 2 + (here - z) ** 2)  # the jump onto the face
         arc = arc + jnp.where(step_in, walked, 0.0)
         r, z = jnp.where(step_in, to, r), jnp.where(step_in, z_to, z)
         return n + 1, r, z, arc, step_in & ~leaves & (to < limit - eps)
@@ -530,7 +542,8 @@ def follow_faces(
     face after face, up to radius `limit`, for the spokes `going`.
 
     At each step the visible face just beyond the radius reached (the lowest z among the faces
-    that cover it) is taken if it meets the surface followed so far to within `jump` [m], and
+    that cover it; where none does, a crack of the scan, the face entering nearest beyond it,
+    within `_CRACK`) is taken if it meets the surface followed so far to within `jump` [m], and
     followed to where it leaves the spoke, reaches `limit`, or leaves the band `band` (z bounds,
     (B, n_spokes) each); a step without such a face, or after `hops` faces, ends the walk. Exact
     on a faceted surface: the profile the rays would sample as their spacing tends to zero.
@@ -564,7 +577,9 @@ def walk_spokes(
 
     # Cracks: samples that miss between two hit faces less than `_CRACK` apart along the spoke
     # (the gap measured from face to face, not between samples, so the same at every δ), across
-    # which the profile is smooth (the cliff test below, over the gap), are bridged by the chord.
+    # which the profile is smooth (the cliff test below, over the gap), are bridged by the chord;
+    # so are those between faces farther apart, where a walk across the faces between shows
+    # that no gap there is wider than a crack (`maybe`, walked below).
     index = jnp.arange(n_profile)
     prev_hit = jax.lax.associative_scan(jnp.maximum, jnp.where(hits, index, -1), axis=2)
     next_hit = jax.lax.associative_scan(
@@ -575,15 +590,18 @@ def walk_spokes(
     rise, span = at(heights, ka) - h_b, rest[ka] - rest[kb]
     lo = jnp.minimum(at(slope_min, kb), at(slope_min, ka))
     hi = jnp.maximum(at(slope_max, kb), at(slope_max, ka))
-    crack = (
+    miss = (
         ~hits
         & (prev_hit >= 0)
         & (next_hit < n_profile)
-        & (at(profiles.entries, ka) - at(profiles.exits, kb) <= _CRACK)
         & (rise >= span * lo - tol)
         & (rise <= span * hi + tol)
     )
-    crack = jax.lax.stop_gradient(crack)
+    # Where the hit faces are farther apart than `_CRACK`, faces no sample hit may close the
+    # gap to less: bridged for now, and the faces are walked across it below (`maybe`).
+    certain = at(profiles.entries, ka) - at(profiles.exits, kb) <= _CRACK
+    crack = jax.lax.stop_gradient(miss)
+    maybe = jax.lax.stop_gradient(miss & ~certain)
     span = jnp.where(span > 0, span, 1.0)
     heights = jnp.where(crack, h_b + (rest - rest[kb]) / span * rise, heights)
     hits = hits | crack
@@ -623,23 +641,38 @@ def walk_spokes(
     low = gap * jnp.minimum(slope_min[..., :-1], slope_min[..., 1:])
     high = gap * jnp.maximum(slope_max[..., :-1], slope_max[..., 1:])
     smooth = (rise >= low - tol) & (rise <= high + tol)
-    # Where the test's answer rests on faces no sample saw — it passes only by the slopes'
-    # allowance (faces unseen between, and more rise than Δd), or it fails across unseen faces or
+    # Where the test's answer rests on faces no sample saw, the faces are walked from the one
+    # sample to the next (`follow_faces`): the surface is continuous there exactly when the walk
+    # gets there. Two kinds of step, the first of each on a spoke: one the test passes only by
+    # the slopes' allowance (faces unseen between, and more rise than Δd) or across an unseen
+    # part longer than a crack (a hole may hide there), and one it fails across unseen faces or
     # across faces that overlap along the spoke (a fold: near its entry the next sample's face
-    # is hidden under this one's) — the first such step on each spoke is walked face by face
-    # from the one sample to the next (`follow_faces`): the surface is continuous there exactly
-    # when the walk gets there.
+    # is hidden under this one's), or a miss whose hit faces lie farther apart than a crack
+    # (`maybe`: faces no sample hit may close the gap, and the walk goes on to the next hit).
     seen = profiles.hits & in_band
+    into_miss = seen[..., :-1] & maybe[..., 1:]
     seen = seen[..., :-1] & seen[..., 1:]
     unseen = gap > 1e-3 * step
     allowed = smooth & unseen & (jnp.abs(rise) > tol) & single[..., :-1] & single[..., 1:]
+    passing = seen & (allowed | (smooth & (gap > _CRACK)))
     folded = profiles.entries[..., 1:] < profiles.exits[..., :-1] - 1e-3 * step
-    doubtful = jax.lax.stop_gradient(seen & (allowed | (~smooth & (unseen | folded))))
-    first = jnp.argmax(doubtful, axis=-1)[..., None]
-    some = jnp.any(doubtful, axis=-1)
-    # Contact as far as it would go were that step smooth (where the end walk may start).
+    failing = (seen & ~smooth & (unseen | folded)) | into_miss
+    target = jnp.minimum(next_hit, n_profile - 1)  # the next sample with a hit of its own
+
+    def first_step(doubtful):
+        doubtful = jax.lax.stop_gradient(doubtful)
+        first = jnp.argmax(doubtful, axis=-1)[..., None]
+        nxt = at(target, jnp.minimum(first + 1, n_profile - 1))
+        return first, nxt, jnp.any(doubtful, axis=-1)
+
+    steps = [first_step(failing), first_step(passing)]
+    # Contact as far as it would go were those steps smooth (where the end walk may start); a gap
+    # that may be a crack is bridged only where it is walked.
+    first, nxt, some = steps[0]
     bridged = smooth | (some[..., None] & (index[:-1] == first))
     bridgeable = jnp.concatenate([jnp.ones_like(h0, bool), bridged], axis=-1)
+    walked_gap = some[..., None] & (index > first) & (index < nxt)
+    bridgeable = bridgeable & ~(maybe & ~walked_gap)
     on_surface = jnp.cumprod(in_band & bridgeable, axis=-1).astype(bool)
 
     # Between the last sample in contact, k, and the next one the surface goes on: to a box's
@@ -649,31 +682,32 @@ def walk_spokes(
     # next sample, where that sample misses the surface or meets it farther from the pad (a
     # nearer surface there may cover the faces, and stays a cliff at the sample): one more
     # profile point, reached along the faces' polyline, whose arc length is walked exactly.
-    # The faces both walks may meet are listed once: those of the doubtful step's segment, and
-    # of the segment after the last sample in contact (k = the step's start, where it breaks).
-    nxt = jnp.minimum(first + 1, n_profile - 1)
-    r_from, h_from, r_next, h_next = jax.lax.stop_gradient(
-        (rest[first[..., 0]], take(heights, first), rest[nxt[..., 0]], take(heights, nxt))
-    )
+    # The faces all walks may meet are listed once: those of the doubtful steps' segments, and
+    # of the segment after the last sample in contact (k = a step's start, where it breaks).
+    ends = [
+        jax.lax.stop_gradient(
+            (rest[first[..., 0]], take(heights, first), rest[nxt[..., 0]], take(heights, nxt))
+        )
+        for first, nxt, _ in steps
+    ]
     n_seen = jnp.sum(on_surface, axis=-1)
     k_seen = jnp.maximum(n_seen - 1, 0)
-    spans = [
-        (r_from, r_next, some),
-        (rest[k_seen], rest[k_seen] + step, (n_seen >= 1) & (n_seen < n_profile)),
-    ]
+    spans = [(r_from, r_next, some) for (r_from, _, r_next, _), (_, _, some) in zip(ends, steps)]
+    spans.append((rest[k_seen], rest[k_seen] + step, (n_seen >= 1) & (n_seen < n_profile)))
     listed, dropped = _faces_ahead(profiles.faces, jax.lax.stop_gradient(spans))
     band = jax.lax.stop_gradient(
         (h0[..., 0] - gripper.band_height, h0[..., 0] + gripper.band_height)
     )
-    r_to, z_to, _ = _walk_faces(listed, r_from, h_from, r_next, band, tol, some, _HOPS)
-    broken = some & ((r_to < r_next - 1e-6) | (jnp.abs(z_to - h_next) > tol))
-    on_surface = on_surface & ~(broken[..., None] & (index > first))
+    for (r_from, h_from, r_next, h_next), (first, _, some) in zip(ends, steps):
+        r_to, z_to, _ = _walk_faces(listed, r_from, h_from, r_next, band, tol, some, _HOPS)
+        broken = some & ((r_to < r_next - 1e-6) | (jnp.abs(z_to - h_next) > tol))
+        on_surface = on_surface & ~(broken[..., None] & (index > first))
 
     n_on = jnp.sum(on_surface, axis=-1)
     k = jnp.maximum(n_on - 1, 0)[..., None]
     after = jnp.minimum(n_on, n_profile - 1)[..., None]
     h_k, r_k = take(heights, k), rest[k[..., 0]]
-    behind = ~take(hits, after) | (take(heights, after) > h_k)
+    behind = ~take(hits & ~maybe, after) | (take(heights, after) > h_k)  # `maybe`: a miss
     going = jax.lax.stop_gradient((n_on >= 1) & (n_on < n_profile) & behind)
     r_start, h_start = jax.lax.stop_gradient((r_k, h_k))
     r_end, h_end, walked = _walk_faces(
