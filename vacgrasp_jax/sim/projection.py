@@ -644,17 +644,21 @@ def walk_spokes(
     # Where the test's answer rests on faces no sample saw, the faces are walked from the one
     # sample to the next (`follow_faces`): the surface is continuous there exactly when the walk
     # gets there. Two kinds of step, the first of each on a spoke: one the test passes only by
-    # the slopes' allowance (faces unseen between, and more rise than Δd) or across an unseen
-    # part longer than a crack (a hole may hide there), and one it fails across unseen faces or
-    # across faces that overlap along the spoke (a fold: near its entry the next sample's face
-    # is hidden under this one's), or a miss whose hit faces lie farther apart than a crack
-    # (`maybe`: faces no sample hit may close the gap, and the walk goes on to the next hit).
+    # the slopes' allowance (faces unseen between, and more rise than Δd) or, on a spoke without
+    # such a step, across an unseen part longer than a crack (a hole may hide there), and one it
+    # fails across unseen faces or across faces that overlap along the spoke (a fold: near its
+    # entry the next sample's face is hidden under this one's), or a miss whose hit faces lie
+    # farther apart than a crack (`maybe`: faces no sample hit may close the gap; the walk goes
+    # on to the next hit).
     seen = profiles.hits & in_band
     into_miss = seen[..., :-1] & maybe[..., 1:]
     seen = seen[..., :-1] & seen[..., 1:]
     unseen = gap > 1e-3 * step
     allowed = smooth & unseen & (jnp.abs(rise) > tol) & single[..., :-1] & single[..., 1:]
-    passing = seen & (allowed | (smooth & (gap > _CRACK)))
+    # A hole is checked only on spokes without a step that passes by the allowance (a wall
+    # found unseen between two samples matters more than a hole between faces of a smooth top).
+    allowed, hole = seen & allowed, seen & smooth & (gap > _CRACK)
+    passing = jnp.where(jnp.any(allowed, axis=-1, keepdims=True), allowed, hole)
     folded = profiles.entries[..., 1:] < profiles.exits[..., :-1] - 1e-3 * step
     failing = (seen & ~smooth & (unseen | folded)) | into_miss
     target = jnp.minimum(next_hit, n_profile - 1)  # the next sample with a hit of its own
