@@ -26,7 +26,7 @@ from vacgrasp_jax.sim.projection import (
 )
 from vacgrasp_jax.sim.quality import _batch_jit, grasp_quality
 from vacgrasp_jax.types import Gripper, Settings
-from vacgrasp_jax.world.meshes import load_folder, to_trimesh
+from vacgrasp_jax.world.meshes import load_folder, mesh_from_arrays, to_trimesh
 from vacgrasp_jax.world.objects import default_objects
 
 GRIPPER = Gripper()
@@ -127,14 +127,12 @@ def _dense_spokes(mesh, center, approach, radii):
 _SPOKES = (0, 8, 17, 30)
 
 
-def test_following_faces_walks_the_surface_rays_would_sample(meshes):
-    """`follow_faces` from a profile sample to the end of the surface (a miss, a jump of more than
-    Δd, the band) against rays every 20 µm along the spoke: the same end and the same arc length
-    (the polyline of the dense rays), on the embedded torus's curved sides."""
-    mesh = meshes["torus"]
-    centers, approaches = grasps(mesh, seed=3, n=4, cone=math.radians(20.0))
+def _walks_against_dense_rays(mesh, centers, approaches, start):
+    """`follow_faces` from radius `start` on the spokes of `_SPOKES` against rays every 20 µm
+    along them: the same end and the same arc length (the polyline of the dense rays). Returns
+    how many spokes were compared and how many of those end before the pad's rim."""
     profiles = _profiles(mesh, centers, approaches)
-    start, end = 0.010, GRIPPER.pad_radius
+    end = GRIPPER.pad_radius
     dense = np.arange(start, end, 20e-6, dtype=np.float32)
     n_spokes = pad_layout(GRIPPER).n_spokes
     height = np.zeros((len(centers), n_spokes), np.float32)
@@ -153,12 +151,9 @@ def test_following_faces_walks_the_surface_rays_would_sample(meshes):
             slope = abs(z[j, n - 1] - z[j, n - 2]) / 20e-6
             height[i, spoke], going[i, spoke] = z[j, 0], True
             expected[i, spoke] = (dense[n - 1], arc, 25e-6 * math.hypot(1, slope), n < len(dense))
-    assert len(expected) >= 8
     r = jnp.full(height.shape, start)
     band = (jnp.full(height.shape, -GRIPPER.band_height), jnp.full(height.shape, 0.03))
-    # One program (eagerly, each of the walk's operations would compile on its own).
-    follow = jax.jit(follow_faces, static_argnames=("jump", "hops"))
-    r_end, _, walked, dropped = follow(
+    r_end, _, walked, dropped = _follow(
         profiles.faces,
         r,
         jnp.asarray(height),
@@ -174,7 +169,39 @@ def test_following_faces_walks_the_surface_rays_would_sample(meshes):
         ended += stops
         assert -1e-6 <= float(r_end[i, spoke]) - r_dense <= 25e-6, (i, spoke)
         assert -1e-5 <= float(walked[i, spoke]) - arc <= 0.002 * arc + last_step, (i, spoke)
+    return len(expected), ended
+
+
+# One program (eagerly, each of the walk's operations would compile on its own).
+_follow = jax.jit(follow_faces, static_argnames=("jump", "hops"))
+
+
+def test_following_faces_walks_the_surface_rays_would_sample(meshes):
+    """From a profile sample to the end of the surface (a miss, a jump of more than Δd, the band),
+    on the embedded torus's curved sides, as the dense rays see it."""
+    mesh = meshes["torus"]
+    centers, approaches = grasps(mesh, seed=3, n=4, cone=math.radians(20.0))
+    compared, ended = _walks_against_dense_rays(mesh, centers, approaches, start=0.010)
+    assert compared >= 8
     assert ended >= 2  # some walks end on the surface, not at the pad's rim
+
+
+def test_following_faces_takes_a_face_that_enters_in_front_of_the_one_followed():
+    """A floor with a flap 0.5 mm above it over 5 mm <= x <= 8 mm (a fold or sliver of a scan):
+    the flap enters the spoke in front of the floor's face, midway along it, and hides it. The
+    walk steps onto the flap where it enters and back onto the floor where it ends, as the dense
+    rays do (following the floor's face to its end would walk 1 mm less)."""
+    w = 0.05
+    floor = [(-w, -w, 0.0), (w, -w, 0.0), (w, w, 0.0), (-w, w, 0.0)]
+    flap = [(0.005, -w, 5e-4), (0.008, -w, 5e-4), (0.008, w, 5e-4), (0.005, w, 5e-4)]
+    quads = np.array([(0, 1, 2), (0, 2, 3)])  # counter-clockwise seen from +z: faces up
+    with pytest.warns(UserWarning, match="watertight"):
+        mesh = mesh_from_arrays(np.array(floor + flap), np.concatenate([quads, quads + 4]))
+    # Top-down grasps, the spokes at 0° and 64° crossing the flap (those at 136° and 240° not).
+    centers = jnp.asarray([(0.0, y, 0.0) for y in (-0.01, 0.0, 0.01)], jnp.float32)
+    approaches = jnp.tile(jnp.asarray([0.0, 0.0, -1.0]), (3, 1))
+    compared, ended = _walks_against_dense_rays(mesh, centers, approaches, start=0.002)
+    assert compared == 12 and ended == 0
 
 
 @pytest.mark.slow  # two more compiles; the host-side fallback is tested below by default

@@ -479,8 +479,10 @@ def _faces_ahead(faces: FacesAlong, spans) -> tuple[_Listed, jax.Array]:
     return listed, n_ahead > idx.shape[1]
 
 
-def _walk_faces(listed: _Listed, start, height, limit, band, jump, going, hops):
-    """`follow_faces` over the faces `listed`: the radius, height and arc length reached."""
+def _walk_faces(listed: _Listed, start, height, limit, band, jump, going, hops, fronts=True):
+    """`follow_faces` over the faces `listed`: the radius, height and arc length reached. With
+    `fronts` False a face entering in front of the one followed, midway along it, is not looked
+    for (one scatter per hop less)."""
     b, n_spokes = start.shape
     entry, exit_, z0, slope, cell = listed.entry, listed.exit, listed.z0, listed.slope, listed.cell
     low, high = band
@@ -507,7 +509,18 @@ def _walk_faces(listed: _Listed, start, height, limit, band, jump, going, hops):
         r_in = jnp.where(best >= _ACROSS, entry[pick], r)  # past the crack, if one is crossed
         step_in = going & (best < NO_HIT) & (jnp.abs(here - z) <= jump) & (r_in < limit)
         step_in = step_in & (here >= low) & (here <= high)
+        # A face that enters the spoke in front of the one followed (lower z), before that one
+        # leaves it (a fold or sliver of the scan), hides it from there on: the step ends there.
         to = jnp.minimum(out, limit)
+        if fronts:
+            r_f, z_f, s_f = (x.reshape(-1)[cell] for x in (r_in, here, slope_w))
+            emerges = (entry > r_f + eps) & (z0 < z_f + s_f * (entry - r_f) - eps)
+            cut = (
+                jnp.full(b * n_spokes, NO_HIT, r.dtype)
+                .at[cell]
+                .min(jnp.where(emerges, entry, NO_HIT))
+            )
+            to = jnp.minimum(to, cut.reshape(b, n_spokes))
         z_to = here + slope_w * (to - r_in)
         leaves = (z_to < low) | (z_to > high)
         bound = jnp.where(z_to > high, high, low)
@@ -544,12 +557,14 @@ def follow_faces(
     At each step the visible face just beyond the radius reached (the lowest z among the faces
     that cover it; where none does, a crack of the scan, the face entering nearest beyond it,
     within `_CRACK`) is taken if it meets the surface followed so far to within `jump` [m], and
-    followed to where it leaves the spoke, reaches `limit`, or leaves the band `band` (z bounds,
-    (B, n_spokes) each); a step without such a face, or after `hops` faces, ends the walk. Exact
-    on a faceted surface: the profile the rays would sample as their spacing tends to zero.
+    followed to where it leaves the spoke, reaches `limit`, leaves the band `band` (z bounds,
+    (B, n_spokes) each), or another face enters the spoke in front of it (a fold or sliver of a
+    scan, which hides it from there on); a step without such a face, or after `hops` faces, ends
+    the walk. Exact on a faceted surface: the profile the rays would sample as their spacing
+    tends to zero.
 
     Returns the radius and height reached and the arc length walked (vertical jumps included),
-    (B, n_spokes) each, and (B,) whether some faces ahead did not fit the walk's list (a quarter
+    (B, n_spokes) each, and (B,) whether some faces ahead did not fit the walk's list (a third
     of the crossings'; then redo the grasp with longer lists). No gradients: the faces are
     bookkeeping.
     """
@@ -649,7 +664,8 @@ def walk_spokes(
     # fails across unseen faces or across faces that overlap along the spoke (a fold: near its
     # entry the next sample's face is hidden under this one's), or a miss whose hit faces lie
     # farther apart than a crack (`maybe`: faces no sample hit may close the gap; the walk goes
-    # on to the next hit).
+    # on to the next hit). These walks take a face that enters in front of the one they follow:
+    # a sliver there (the YCB mug's side) is what a finer profile stops at.
     seen = profiles.hits & in_band
     into_miss = seen[..., :-1] & maybe[..., 1:]
     seen = seen[..., :-1] & seen[..., 1:]
@@ -714,8 +730,11 @@ def walk_spokes(
     behind = ~take(hits & ~maybe, after) | (take(heights, after) > h_k)  # `maybe`: a miss
     going = jax.lax.stop_gradient((n_on >= 1) & (n_on < n_profile) & behind)
     r_start, h_start = jax.lax.stop_gradient((r_k, h_k))
+    # Not looking for faces in front of the one followed: on the bench meshes where that moved
+    # the doubtful steps' verdicts (mug, potted meat can, bleach cleanser, power drill) it left
+    # this walk's p95 |Δq| as it was, and cost 8% of the throughput.
     r_end, h_end, walked = _walk_faces(
-        listed, r_start, h_start, r_start + step, band, tol, going, _HOPS
+        listed, r_start, h_start, r_start + step, band, tol, going, _HOPS, fronts=False
     )
     ends = going & (r_end > r_start + 1e-3 * step)
     at_end = ends[..., None] & (index == n_on[..., None])
