@@ -231,7 +231,9 @@ def test_batched_projection_equals_single(meshes):
     for i in range(0, N_GRASPS, 5):
         one = single(mesh, centers[i], approaches[i], GRIPPER, SETTINGS, rolls[i])
         np.testing.assert_array_equal(one.vertex_contact, batched.vertex_contact[i])
-        np.testing.assert_allclose(one.vertices, batched.vertices[i], atol=1e-7)
+        # Float32 round-off only: the walks sum arc lengths hop by hop, fused differently in the
+        # two programs (one vertex of 1,758 was 1.06e-7 m apart).
+        np.testing.assert_allclose(one.vertices, batched.vertices[i], atol=5e-7)
 
 
 def test_quality_is_unchanged_by_the_fallback(meshes):
