@@ -218,7 +218,9 @@ def test_same_bytes_with_two_devices(reference, tmp_path):
         "import jax, sys; assert len(jax.devices()) == 2, jax.devices();"
         "from vacgrasp_jax.cli import main; sys.exit(main(sys.argv[1:]))"
     )
-    env = _env(XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    # The suite's XLA flags kept (conftest's emitters): other emitters give other float bits.
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env = _env(XLA_FLAGS=flags.strip())
     run = subprocess.run(
         [sys.executable, "-c", code, "synthesize", "--config", str(config), "--out", str(out), "--quiet"],
         env=env, capture_output=True, text=True, timeout=600,
