@@ -127,6 +127,10 @@ def _dense_spokes(mesh, center, approach, radii):
 _SPOKES = (0, 8, 17, 30)
 
 
+# One program (eagerly, each of the walk's operations would compile on its own).
+_follow = jax.jit(follow_faces, static_argnames=("jump", "hops"))
+
+
 def _walks_against_dense_rays(mesh, centers, approaches, start):
     """`follow_faces` from radius `start` on the spokes of `_SPOKES` against rays every 20 µm
     along them: the same end and the same arc length (the polyline of the dense rays). Returns
@@ -170,10 +174,6 @@ def _walks_against_dense_rays(mesh, centers, approaches, start):
         assert -1e-6 <= float(r_end[i, spoke]) - r_dense <= 25e-6, (i, spoke)
         assert -1e-5 <= float(walked[i, spoke]) - arc <= 0.002 * arc + last_step, (i, spoke)
     return len(expected), ended
-
-
-# One program (eagerly, each of the walk's operations would compile on its own).
-_follow = jax.jit(follow_faces, static_argnames=("jump", "hops"))
 
 
 def test_following_faces_walks_the_surface_rays_would_sample(meshes):

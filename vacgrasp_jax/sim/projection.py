@@ -509,10 +509,10 @@ def _walk_faces(listed: _Listed, start, height, limit, band, jump, going, hops, 
         r_in = jnp.where(best >= _ACROSS, entry[pick], r)  # past the crack, if one is crossed
         step_in = going & (best < NO_HIT) & (jnp.abs(here - z) <= jump) & (r_in < limit)
         step_in = step_in & (here >= low) & (here <= high)
-        # A face that enters the spoke in front of the one followed (lower z), before that one
-        # leaves it (a fold or sliver of the scan), hides it from there on: the step ends there.
         to = jnp.minimum(out, limit)
         if fronts:
+            # A face that enters the spoke in front of the one followed (lower z), before that
+            # one leaves it (a fold or sliver of the scan), hides it from there: the step ends.
             r_f, z_f, s_f = (x.reshape(-1)[cell] for x in (r_in, here, slope_w))
             emerges = (entry > r_f + eps) & (z0 < z_f + s_f * (entry - r_f) - eps)
             cut = (
@@ -704,7 +704,7 @@ def walk_spokes(
     # profile point, reached along the faces' polyline, whose arc length is walked exactly.
     # The faces all walks may meet are listed once: those of the doubtful steps' segments, and
     # of the segment after the last sample in contact (k = a step's start, where it breaks).
-    ends = [
+    segments = [
         jax.lax.stop_gradient(
             (rest[first[..., 0]], take(heights, first), rest[nxt[..., 0]], take(heights, nxt))
         )
@@ -712,13 +712,15 @@ def walk_spokes(
     ]
     n_seen = jnp.sum(on_surface, axis=-1)
     k_seen = jnp.maximum(n_seen - 1, 0)
-    spans = [(r_from, r_next, some) for (r_from, _, r_next, _), (_, _, some) in zip(ends, steps)]
+    spans = [
+        (r_from, r_next, some) for (r_from, _, r_next, _), (_, _, some) in zip(segments, steps)
+    ]
     spans.append((rest[k_seen], rest[k_seen] + step, (n_seen >= 1) & (n_seen < n_profile)))
     listed, dropped = _faces_ahead(profiles.faces, jax.lax.stop_gradient(spans))
     band = jax.lax.stop_gradient(
         (h0[..., 0] - gripper.band_height, h0[..., 0] + gripper.band_height)
     )
-    for (r_from, h_from, r_next, h_next), (first, _, some) in zip(ends, steps):
+    for (r_from, h_from, r_next, h_next), (first, _, some) in zip(segments, steps):
         r_to, z_to, _ = _walk_faces(listed, r_from, h_from, r_next, band, tol, some, _HOPS)
         broken = some & ((r_to < r_next - 1e-6) | (jnp.abs(z_to - h_next) > tol))
         on_surface = on_surface & ~(broken[..., None] & (index > first))
