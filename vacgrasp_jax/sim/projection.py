@@ -158,6 +158,21 @@ def _compact(mask: jax.Array, size: int):
     return idx.reshape(b, size), jnp.arange(size) < total[:, None], total
 
 
+def _compact_flat(mask: jax.Array, size: int):
+    """`_compact` over the whole batch, grasp after grasp: the flat indices (into `mask` (B, n)
+    raveled) of its first `size` True entries, their validity (size,), and how many there are.
+    Ranked row by row and offset by the rows before (one scan along a row of B · n entries is
+    several times slower on CPU)."""
+    b, n = mask.shape
+    rank = _scan(jnp.add, mask.astype(jnp.int32))
+    counts = rank[:, -1]
+    rank = rank - 1 + (jnp.cumsum(counts) - counts)[:, None]
+    slot = jnp.where(mask & (rank < size), rank, size).reshape(-1)
+    idx = jnp.zeros(size, jnp.int32).at[slot].set(jnp.arange(b * n, dtype=jnp.int32), mode="drop")
+    total = jnp.sum(counts)
+    return idx, jnp.arange(size) < total, total
+
+
 def _expand(counts: jax.Array, payload: jax.Array, payload_bits: int, size: int):
     """Per grasp, lay items with `counts` (B, n) out in `size` slots, item after item.
 
@@ -440,86 +455,122 @@ def surface_profiles(
 
 @struct.dataclass
 class _Listed:
-    """The crossings a face walk may meet, flat over the batch (B · size): where each face enters
-    and leaves its spoke [m], its height at the entry and its slope along the spoke, and its
-    spoke's cell (grasp · n_spokes + spoke)."""
+    """The crossings a face walk may meet, flat over the batch and filled from the front
+    (`count` of them; the rest have entry `NO_HIT`): where each face enters and leaves its spoke
+    [m], its height at the entry and its slope along the spoke, and its spoke's cell
+    (grasp · n_spokes + spoke)."""
 
     entry: jax.Array
     exit: jax.Array
     z0: jax.Array
     slope: jax.Array
     cell: jax.Array
+    count: jax.Array
+
+
+# Face walks go over their list in blocks of this many entries, only as far as it is filled: a
+# chunk's grasps fill a sixth of it on average (1 to 2 fifths at the 99th percentile of a grasp).
+_BLOCK = 1024
 
 
 def _faces_ahead(faces: FacesAlong, spans) -> tuple[_Listed, jax.Array]:
     """The crossings that overlap one of the `spans` (lo, hi, going), (B, n_spokes) each: those
-    on a spoke `going` that meet its part [lo, hi]. Listed in order, into a list a third as long
-    as the crossings' (the walks of a grasp need at most ~1,800 of 2,048–8,192 on the YCB bench
-    meshes, ~1,200 at the 99th percentile of the densest), and moved into GCS. Returns them and
-    (B,) whether some did not fit."""
+    on a spoke `going` that meet its part [lo, hi]. Listed in order, grasp after grasp, into one
+    list for the batch a third as long as its crossings' (the walks of a grasp need at most
+    ~1,800 of 2,048–8,192 on the YCB bench meshes, so a grasp may take more than its share where
+    others take less), and moved into GCS. Returns them and (B,) whether some of a grasp's did
+    not fit."""
     b, n_spokes = spans[0][0].shape
+    n = faces.spoke.shape[1]
     ahead = False
     for lo, hi, going in spans:
         lo_c, hi_c, going_c = (_rows(x, faces.spoke) for x in (lo, hi, going))
         ahead = ahead | (going_c & (faces.entry <= hi_c) & (faces.exit > lo_c))
-    idx, listed, n_ahead = _compact(ahead, max(faces.spoke.shape[1] // 3, 16))
+    size = _BLOCK * -(-max(b * n // 3, 16) // _BLOCK)
+    idx, listed, total = _compact_flat(ahead, size)
     entry, exit_, spoke, face = (
-        _rows(x, idx) for x in (faces.entry, faces.exit, faces.spoke, faces.face)
+        x.reshape(-1)[idx] for x in (faces.entry, faces.exit, faces.spoke, faces.face)
     )
     entry = jnp.where(listed, entry, NO_HIT)
     # Each face's height along its spoke: z0 + slope · (t − entry).
-    coords = _faces_in_gcs(faces.triangles, face, faces.centers, faces.frames)
+    grasp = idx // n
+    rows = faces.triangles.reshape(-1, 9)[face][:, None]
+    coords = [x[:, 0] for x in _rows_in_gcs(rows, faces.centers[grasp], faces.frames[grasp])]
     ax, ay, az = coords[:3]
     angle = spoke.astype(ax.dtype) * (2 * math.pi / n_spokes)
     ux, uy = jnp.cos(angle), jnp.sin(angle)
     grad_x, grad_y, slope = _gradient_along(coords, ux, uy)
     z0 = az + grad_x * (entry * ux - ax) + grad_y * (entry * uy - ay)
-    rows = n_spokes * jnp.arange(b, dtype=spoke.dtype)[:, None]
-    listed = _Listed(*(x.reshape(-1) for x in (entry, exit_, z0, slope, spoke + rows)))
-    return listed, n_ahead > idx.shape[1]
+    listed = _Listed(entry, exit_, z0, slope, spoke + n_spokes * grasp, jnp.minimum(total, size))
+    return listed, jnp.cumsum(jnp.sum(ahead, axis=1)) > size
 
 
 def _walk_faces(listed: _Listed, start, height, limit, band, jump, going, hops, fronts=True):
     """`follow_faces` over the faces `listed`: the radius, height and arc length reached. With
     `fronts` False a face entering in front of the one followed, midway along it, is not looked
-    for (one scatter per hop less)."""
+    for (one pass over the list per hop less)."""
     b, n_spokes = start.shape
-    entry, exit_, z0, slope, cell = listed.entry, listed.exit, listed.z0, listed.slope, listed.cell
+    cells = b * n_spokes
+    columns = (listed.entry, listed.exit, listed.z0, listed.slope, listed.cell)
     low, high = band
     eps = 1e-6
-    order = jnp.arange(cell.shape[0], dtype=jnp.int32)
+    n_blocks = (listed.count + _BLOCK - 1) // _BLOCK
+
+    def fold(fn, init):
+        # fn(acc, offset, entry, exit, z0, slope, cell) over the filled blocks of the list.
+        def block(i, acc):
+            at = i * _BLOCK
+            return fn(acc, at, *(jax.lax.dynamic_slice_in_dim(x, at, _BLOCK) for x in columns))
+
+        return jax.lax.fori_loop(0, n_blocks, block, init)
 
     def hop(state):
         n, r, z, arc, going = state
-        r_c = r.reshape(-1)[cell]
-        covers = (entry <= r_c + eps) & (exit_ > r_c + eps)
-        # Where no face covers r (a crack of the scan), the nearest face entering within `_CRACK`;
-        # keys above `_ACROSS` rank those by their entry, below every face that covers r.
-        across = (entry > r_c + eps) & (entry <= r_c + _CRACK)
-        here = z0 + slope * (jnp.maximum(r_c, entry) - entry)
-        key = jnp.where(covers, here + slope * eps, NO_HIT)  # the lower envelope beyond r
-        key = jnp.where(across & ~covers, _ACROSS + (entry - r_c), key)
-        best = jnp.full(b * n_spokes, NO_HIT, r.dtype).at[cell].min(key)
-        winner = jnp.where((key < NO_HIT) & (key == best[cell]), cell, b * n_spokes)
-        # The lowest face's entry (the last listed, where faces tie), gathered from the list.
-        pick = jnp.full(b * n_spokes, -1, jnp.int32).at[winner].max(order, mode="drop")
-        pick = jnp.maximum(pick, 0).reshape(b, n_spokes)
-        here, slope_w, out = here[pick], slope[pick], exit_[pick]
-        best = best.reshape(b, n_spokes)
-        r_in = jnp.where(best >= _ACROSS, entry[pick], r)  # past the crack, if one is crossed
+        r_flat = r.reshape(-1)
+
+        def keys(entry, exit_, z0, slope, cell):
+            r_c = r_flat[cell]
+            covers = (entry <= r_c + eps) & (exit_ > r_c + eps)
+            # Where no face covers r (a crack of the scan), the nearest face entering within
+            # `_CRACK`; keys above `_ACROSS` rank those by their entry, below every face that
+            # covers r.
+            across = (entry > r_c + eps) & (entry <= r_c + _CRACK)
+            here = z0 + slope * (jnp.maximum(r_c, entry) - entry)
+            key = jnp.where(covers, here + slope * eps, NO_HIT)  # the lower envelope beyond r
+            return jnp.where(across & ~covers, _ACROSS + (entry - r_c), key)
+
+        def lowest(best, at, *block):
+            return best.at[block[-1]].min(keys(*block))
+
+        best = fold(lowest, jnp.full(cells, NO_HIT, r.dtype))
+
+        def last_lowest(pick, at, *block):
+            key, cell = keys(*block), block[-1]
+            winner = jnp.where((key < NO_HIT) & (key == best[cell]), cell, cells)
+            return pick.at[winner].max(at + jnp.arange(_BLOCK, dtype=jnp.int32), mode="drop")
+
+        # The lowest face (the last listed, where faces tie), gathered from the list.
+        pick = jnp.maximum(fold(last_lowest, jnp.full(cells, -1, jnp.int32)), 0)
+        entry_w, out, z0_w, slope_w = (x[pick] for x in columns[:4])
+        here = z0_w + slope_w * (jnp.maximum(r_flat, entry_w) - entry_w)
+        r_in = jnp.where(best >= _ACROSS, entry_w, r_flat)  # past the crack, if one is crossed
+        here, slope_w, out, best, r_in = (
+            x.reshape(b, n_spokes) for x in (here, slope_w, out, best, r_in)
+        )
         step_in = going & (best < NO_HIT) & (jnp.abs(here - z) <= jump) & (r_in < limit)
         step_in = step_in & (here >= low) & (here <= high)
         to = jnp.minimum(out, limit)
         if fronts:
             # A face that enters the spoke in front of the one followed (lower z), before that
             # one leaves it (a fold or sliver of the scan), hides it from there: the step ends.
-            r_f, z_f, s_f = (x.reshape(-1)[cell] for x in (r_in, here, slope_w))
-            emerges = (entry > r_f + eps) & (z0 < z_f + s_f * (entry - r_f) - eps)
-            cut = (
-                jnp.full(b * n_spokes, NO_HIT, r.dtype)
-                .at[cell]
-                .min(jnp.where(emerges, entry, NO_HIT))
-            )
+            r_f, z_f, s_f = (x.reshape(-1) for x in (r_in, here, slope_w))
+
+            def nearest_in_front(cut, at, entry, exit_, z0, slope, cell):
+                r_c = r_f[cell]
+                emerges = (entry > r_c + eps) & (z0 < z_f[cell] + s_f[cell] * (entry - r_c) - eps)
+                return cut.at[cell].min(jnp.where(emerges, entry, NO_HIT))
+
+            cut = fold(nearest_in_front, jnp.full(cells, NO_HIT, r.dtype))
             to = jnp.minimum(to, cut.reshape(b, n_spokes))
         z_to = here + slope_w * (to - r_in)
         leaves = (z_to < low) | (z_to > high)
@@ -564,9 +615,9 @@ def follow_faces(
     tends to zero.
 
     Returns the radius and height reached and the arc length walked (vertical jumps included),
-    (B, n_spokes) each, and (B,) whether some faces ahead did not fit the walk's list (a third
-    of the crossings'; then redo the grasp with longer lists). No gradients: the faces are
-    bookkeeping.
+    (B, n_spokes) each, and (B,) whether some faces ahead did not fit the walk's list (one for
+    the batch, a third as long as its crossings'; then redo the grasp with longer lists). No
+    gradients: the faces are bookkeeping.
     """
     listed, dropped = _faces_ahead(faces, [(start, limit, going)])
     return *_walk_faces(listed, start, height, limit, band, jump, going, hops), dropped
