@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from vacgrasp_jax.geometry import frame_from_approach, vertical_ray_heights
-from vacgrasp_jax.sim.pad import pad_layout
+from vacgrasp_jax.geometry import NO_HIT, frame_from_approach, vertical_ray_heights
+from vacgrasp_jax.sim import projection
+from vacgrasp_jax.sim.pad import pad_layout, profile_radii
 from vacgrasp_jax.sim.projection import (
     follow_faces,
     project_pad,
@@ -202,6 +203,51 @@ def test_following_faces_takes_a_face_that_enters_in_front_of_the_one_followed()
     approaches = jnp.tile(jnp.asarray([0.0, 0.0, -1.0]), (3, 1))
     compared, ended = _walks_against_dense_rays(mesh, centers, approaches, start=0.002)
     assert compared == 12 and ended == 0
+
+
+def test_compacting_the_batch_lists_the_entries_grasp_after_grasp():
+    """One list for a batch: the flat indices of its True entries in order, cut at the size."""
+    mask = np.random.default_rng(0).random((5, 300)) < 0.3
+    compact = jax.jit(projection._compact_flat, static_argnums=1)
+    for size in (1024, 200):
+        idx, valid, total = (np.asarray(x) for x in compact(mask, size))
+        expected = np.flatnonzero(mask)[:size]
+        assert total == mask.sum() and valid.sum() == len(expected)
+        np.testing.assert_array_equal(idx[valid], expected)
+
+
+def test_following_faces_goes_over_every_filled_block(meshes):
+    """The walks go over their list block by block, as far as it is filled: with two blocks of
+    entries that cover nothing in front of the faces, the same radii, heights and arcs."""
+    mesh = meshes["torus"]
+    centers, approaches = grasps(mesh, seed=3, n=4, cone=math.radians(20.0))
+    profiles = _profiles(mesh, centers, approaches)
+    k = 10  # from the profile sample at 10 mm
+    start = jnp.full(profiles.heights.shape[:2], float(profile_radii(GRIPPER)[k]))
+    height, going = profiles.heights[..., k], profiles.hits[..., k]
+    limit = jnp.full(start.shape, GRIPPER.pad_radius)
+    band = (jnp.full(start.shape, -GRIPPER.band_height), jnp.full(start.shape, 0.03))
+    listed, dropped = jax.jit(projection._faces_ahead)(profiles.faces, [(start, limit, going)])
+    assert not np.any(dropped) and int(listed.count) > 0
+    pad = 2 * projection._BLOCK
+    padded = projection._Listed(
+        *(
+            jnp.concatenate([jnp.full(pad, fill, x.dtype), x])
+            for x, fill in zip(
+                (listed.entry, listed.exit, listed.z0, listed.slope, listed.cell),
+                (NO_HIT, 0.0, 0.0, 0.0, 0),
+            )
+        ),
+        count=listed.count + pad,
+    )
+    walk = jax.jit(projection._walk_faces, static_argnames=("jump", "hops"))
+    walks = [
+        walk(x, start, height, limit, band, jump=GRIPPER.link_step, going=going, hops=16)
+        for x in (listed, padded)
+    ]
+    assert np.sum(np.asarray(walks[0][2]) > 1e-3) >= 8  # spokes walked a millimetre or more
+    for x, y in zip(*walks):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 @pytest.mark.slow  # two more compiles; the host-side fallback is tested below by default
