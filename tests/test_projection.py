@@ -210,9 +210,10 @@ def test_compacting_the_batch_lists_the_entries_grasp_after_grasp():
     mask = np.random.default_rng(0).random((5, 300)) < 0.3
     compact = jax.jit(projection._compact_flat, static_argnums=1)
     for size in (1024, 200):
-        idx, valid, total = (np.asarray(x) for x in compact(mask, size))
+        idx, valid, ends = (np.asarray(x) for x in compact(mask, size))
         expected = np.flatnonzero(mask)[:size]
-        assert total == mask.sum() and valid.sum() == len(expected)
+        np.testing.assert_array_equal(ends, np.cumsum(mask.sum(axis=1)))
+        assert valid.sum() == len(expected)
         np.testing.assert_array_equal(idx[valid], expected)
 
 

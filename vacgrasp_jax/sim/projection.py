@@ -160,17 +160,18 @@ def _compact(mask: jax.Array, size: int):
 
 def _compact_flat(mask: jax.Array, size: int):
     """`_compact` over the whole batch, grasp after grasp: the flat indices (into `mask` (B, n)
-    raveled) of its first `size` True entries, their validity (size,), and how many there are.
-    Ranked row by row and offset by the rows before (one scan along a row of B · n entries is
-    several times slower on CPU)."""
+    raveled) of its first `size` True entries, their validity (size,), and where each row's
+    entries end in the list (B,) (the last: how many there are; beyond `size`: some of that
+    row's were dropped). Ranked row by row and offset by the rows before (one scan along a row
+    of B · n entries is several times slower on CPU)."""
     b, n = mask.shape
     rank = _scan(jnp.add, mask.astype(jnp.int32))
     counts = rank[:, -1]
-    rank = rank - 1 + (jnp.cumsum(counts) - counts)[:, None]
+    ends = jnp.cumsum(counts)
+    rank = rank - 1 + (ends - counts)[:, None]
     slot = jnp.where(mask & (rank < size), rank, size).reshape(-1)
     idx = jnp.zeros(size, jnp.int32).at[slot].set(jnp.arange(b * n, dtype=jnp.int32), mode="drop")
-    total = jnp.sum(counts)
-    return idx, jnp.arange(size) < total, total
+    return idx, jnp.arange(size) < ends[-1], ends
 
 
 def _expand(counts: jax.Array, payload: jax.Array, payload_bits: int, size: int):
@@ -486,8 +487,8 @@ def _faces_ahead(faces: FacesAlong, spans) -> tuple[_Listed, jax.Array]:
     for lo, hi, going in spans:
         lo_c, hi_c, going_c = (_rows(x, faces.spoke) for x in (lo, hi, going))
         ahead = ahead | (going_c & (faces.entry <= hi_c) & (faces.exit > lo_c))
-    size = _BLOCK * -(-max(b * n // 3, 16) // _BLOCK)
-    idx, listed, total = _compact_flat(ahead, size)
+    size = _BLOCK * -(-max(b * n // 3, 1) // _BLOCK)
+    idx, listed, ends = _compact_flat(ahead, size)
     entry, exit_, spoke, face = (
         x.reshape(-1)[idx] for x in (faces.entry, faces.exit, faces.spoke, faces.face)
     )
@@ -501,8 +502,8 @@ def _faces_ahead(faces: FacesAlong, spans) -> tuple[_Listed, jax.Array]:
     ux, uy = jnp.cos(angle), jnp.sin(angle)
     grad_x, grad_y, slope = _gradient_along(coords, ux, uy)
     z0 = az + grad_x * (entry * ux - ax) + grad_y * (entry * uy - ay)
-    listed = _Listed(entry, exit_, z0, slope, spoke + n_spokes * grasp, jnp.minimum(total, size))
-    return listed, jnp.cumsum(jnp.sum(ahead, axis=1)) > size
+    listed = _Listed(entry, exit_, z0, slope, spoke + n_spokes * grasp, jnp.minimum(ends[-1], size))
+    return listed, ends > size
 
 
 def _walk_faces(listed: _Listed, start, height, limit, band, jump, going, hops, fronts=True):
