@@ -576,14 +576,20 @@ def _print_summary(args, rows: list[dict]) -> None:
 # Stages mode: where the working tree's kernel spends its time, on one mesh.
 
 
-def _chunked(fn, size: int):
+def _chunked(fn, size: int, split: bool = True, merge: bool = True):
     """jit of `fn(mesh, *batch)` over chunks of `size` grasps, one after another (`lax.map`), as
-    `quality.batch_quality` runs its kernel; every leaf of `batch` has a leading axis of grasps."""
+    `quality.batch_quality` runs its kernel; every leaf of `batch` has a leading axis of grasps
+    (without `split`: of chunks), and so has the result (without `merge`: of chunks, for
+    results with lists shared by a chunk)."""
     import jax
 
     def run(mesh, *batch):
-        chunks = jax.tree.map(lambda x: x.reshape(-1, size, *x.shape[1:]), batch)
+        chunks = batch
+        if split:
+            chunks = jax.tree.map(lambda x: x.reshape(-1, size, *x.shape[1:]), batch)
         out = jax.lax.map(lambda xs: fn(mesh, *xs), chunks)
+        if not merge:
+            return out
         return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), out)
 
     return jax.jit(run)
@@ -625,6 +631,7 @@ def stages(args) -> None:
 
     from vacgrasp_jax import Gripper, Settings, grasp_quality, load_mesh, to_trimesh
     from vacgrasp_jax.geometry import frame_from_approach
+    from vacgrasp_jax.sim import projection
     from vacgrasp_jax.sim.projection import project_pads, surface_profiles, walk_spokes
     from vacgrasp_jax.sim.qp import solve_weights
     from vacgrasp_jax.sim.wrench import grasp_matrix
@@ -671,8 +678,13 @@ def stages(args) -> None:
 
     single = dataclasses.replace(settings, fallback_factor=1)
     rounds = _Rounds()
-    profile = rounds.first("profiles", _chunked(profiles, chunk), mesh, *grasps)
-    rounds.first("walk", _chunked(walk, chunk), mesh, profile)
+    # Where a chunk's grasps share their lists (one per chunk, `FacesAlong.grasp`), the profiles
+    # stay in chunks between the two stages.
+    shared = "grasp" in getattr(projection, "FacesAlong", object).__dict__.get(
+        "__dataclass_fields__", {}
+    )
+    profile = rounds.first("profiles", _chunked(profiles, chunk, merge=not shared), mesh, *grasps)
+    rounds.first("walk", _chunked(walk, chunk, split=not shared), mesh, profile)
     pad = rounds.first("pads", _chunked(pads, chunk), mesh, *grasps)
     gm = rounds.first("matrix", _chunked(matrices, chunk), mesh, pad)
     rounds.first("qp", _chunked(weights, chunk), mesh, gm)
@@ -684,7 +696,10 @@ def stages(args) -> None:
     if isinstance(profile, tuple):
         heights, hits, overflow = profile
     else:
-        heights, hits, overflow = profile.heights, profile.hits, profile.overflow
+        heights, hits, overflow = (
+            x.reshape(n, *x.shape[2 if shared else 1 :])
+            for x in (profile.heights, profile.hits, profile.overflow)
+        )
 
     total = t["first pass"]
     rows = [

@@ -12,7 +12,13 @@ import numpy as np
 import pytest
 
 from vacgrasp_jax import load_folder, to_trimesh
-from vacgrasp_jax.sim.budget import PROBE_GRASPS, budget_from_demand, measure_demand, size_bucket
+from vacgrasp_jax.sim.budget import (
+    PROBE_GRASPS,
+    budget_from_demand,
+    first_pass_overflow,
+    measure_demand,
+    size_bucket,
+)
 from vacgrasp_jax.world.sampling import sample_surface_grasps
 
 
@@ -23,16 +29,30 @@ def test_size_buckets_are_powers_of_two_and_their_halfway_points():
     for need in range(1, 5000):
         size = size_bucket(need)
         assert need <= size < 2 * need, need
-    # Sizes are the largest demand × 1.25, bucketed; clusters no more than the mesh has.
+    # Shares are the mean demand plus 4 standard errors of a batch's mean, bucketed (here
+    # 200 + 4 · 100 / √32 = 270.7, 1,853.6 and 1,185.4); clusters no more than the mesh has.
     demand = np.array([[100, 1000, 1100], [300, 2000, 1200]])
-    assert budget_from_demand(demand, n_clusters=1024) == (384, 3072, 1536)
-    assert budget_from_demand(demand, n_clusters=200) == (256, 3072, 1536)
+    assert budget_from_demand(demand, n_clusters=1024) == (384, 2048, 1536)
+    assert budget_from_demand(demand, n_clusters=200) == (256, 2048, 1536)
+    assert budget_from_demand(demand, n_clusters=1024, batch_size=2) == (512, 3072, 1536)
+
+
+def test_a_batch_overflows_from_the_grasp_whose_part_ends_beyond_its_list():
+    demand = np.array([[10, 100, 50], [30, 100, 50], [1, 1, 1], [10, 10, 10], [60, 1, 1]])
+    # Batches of 2 with lists of 2 × (20, 100, 60): the second grasp's clusters end at 40 (they
+    # fit), the fourth's at 11 (its batch starts at the third), the fifth's at 60 > 40.
+    over = first_pass_overflow(demand, (20, 100, 60), batch_size=2)
+    np.testing.assert_array_equal(over, [False, False, False, False, True])
+    over = first_pass_overflow(demand, (20, 100, 60), batch_size=5)  # 111 > 100 clusters
+    np.testing.assert_array_equal(over, [False, False, False, False, True])
+    over = first_pass_overflow(demand, (20, 40, 60), batch_size=5)  # crossings end at 200, 201
+    np.testing.assert_array_equal(over, [False, False, True, True, True])
 
 
 def test_first_pass_overflow_is_below_one_percent_on_every_fixture_mesh(ycb_fixture_dir):
     """64 grasps per mesh other than the probe's (another seed, within 20° of the normal, where
-    synthesis samples) fit the lists sized when the mesh was loaded: a demand above a limit is
-    exactly a first-pass overflow."""
+    synthesis samples) fit the lists sized when the mesh was loaded, in batches of 32 (the kernel
+    flags exactly these, `test_projection`)."""
     meshes = load_folder(ycb_fixture_dir)
     report = {}
     for k, (name, mesh) in enumerate(meshes.items()):
@@ -40,7 +60,7 @@ def test_first_pass_overflow_is_below_one_percent_on_every_fixture_mesh(ycb_fixt
         centers, approaches = sample_surface_grasps(
             tm, PROBE_GRASPS, seed=1000 + k, cone_angle=math.radians(20.0)
         )
-        over = np.any(measure_demand(mesh, centers, approaches) > np.asarray(mesh.budget), axis=1)
+        over = first_pass_overflow(measure_demand(mesh, centers, approaches), mesh.budget)
         report[name] = (mesh.budget, float(np.mean(over)))
     assert len(report) == 8
     assert all(rate <= 0.01 for _, rate in report.values()), report  # of 64 grasps: none

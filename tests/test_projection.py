@@ -18,6 +18,7 @@ import trimesh
 
 from vacgrasp_jax.geometry import NO_HIT, frame_from_approach, vertical_ray_heights
 from vacgrasp_jax.sim import projection
+from vacgrasp_jax.sim.budget import first_pass_overflow
 from vacgrasp_jax.sim.pad import pad_layout, profile_radii
 from vacgrasp_jax.sim.projection import (
     follow_faces,
@@ -205,16 +206,33 @@ def test_following_faces_takes_a_face_that_enters_in_front_of_the_one_followed()
     assert compared == 12 and ended == 0
 
 
-def test_compacting_the_batch_lists_the_entries_grasp_after_grasp():
-    """One list for a batch: the flat indices of its True entries in order, cut at the size."""
-    mask = np.random.default_rng(0).random((5, 300)) < 0.3
-    compact = jax.jit(projection._compact_flat, static_argnums=1)
-    for size in (1024, 200):
-        idx, valid, ends = (np.asarray(x) for x in compact(mask, size))
+def test_a_batch_list_keeps_its_entries_in_order_across_scan_rows():
+    """One list for a batch, grasp after grasp: `_compact` keeps the True entries' indices in
+    order and `_expand` lays items out slot after slot, cut at the size, with running counts,
+    against numpy, over lists several scan rows long (each row offset by the rows before)."""
+    rng = np.random.default_rng(0)
+    n = 3 * projection._ROW + 100
+    mask = rng.random(n) < 0.3
+    compact = jax.jit(projection._compact, static_argnums=1)
+    for size in (2048, 200):
+        idx, valid, count = (np.asarray(x) for x in compact(mask, size))
         expected = np.flatnonzero(mask)[:size]
-        np.testing.assert_array_equal(ends, np.cumsum(mask.sum(axis=1)))
+        np.testing.assert_array_equal(count, np.cumsum(mask))
         assert valid.sum() == len(expected)
         np.testing.assert_array_equal(idx[valid], expected)
+    counts = rng.integers(0, 4, n) * (rng.random(n) < 0.5)
+    payload = rng.integers(0, 32, n)
+    expand = jax.jit(projection._expand, static_argnums=(1, 3))
+    for size in (int(counts.sum()) + 10, 1500):
+        item, carried, rank, valid, ends = (np.asarray(x) for x in expand(counts, size, payload, 5))
+        expected = np.repeat(np.arange(n), counts)[:size]
+        np.testing.assert_array_equal(ends, np.cumsum(counts))
+        assert valid.sum() == len(expected)
+        np.testing.assert_array_equal(item[valid], expected)
+        np.testing.assert_array_equal(carried[valid], payload[expected])
+        np.testing.assert_array_equal(
+            rank[valid], np.arange(len(expected)) - (ends - counts)[expected]
+        )
 
 
 def test_following_faces_goes_over_every_filled_block(meshes):
@@ -249,6 +267,26 @@ def test_following_faces_goes_over_every_filled_block(meshes):
     assert np.sum(np.asarray(walks[0][2]) > 1e-3) >= 8  # spokes walked a millimetre or more
     for x, y in zip(*walks):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_a_grasp_overflows_where_its_part_of_the_batch_list_ends_beyond_it(meshes):
+    """The batch's lists fill grasp after grasp: the kernel flags exactly the grasps that
+    `budget.first_pass_overflow` finds from their demands, and a grasp that needs more than its
+    share fits where the grasps before it needed less."""
+    mesh = meshes["torus"]
+    centers, approaches = grasps(mesh, 5)
+    demand = np.asarray(_profiles(mesh, centers, approaches).demand)  # nothing overflows there
+    limits = tuple(int(x) for x in 0.8 * demand.mean(axis=0))
+    small = Settings(max_clusters=limits[0], max_crossings=limits[1], max_samples=limits[2])
+    frames = jax.vmap(frame_from_approach)(approaches)
+    profiles = jax.jit(surface_profiles, static_argnames=("gripper", "settings"))(
+        mesh, centers, frames, GRIPPER, small
+    )
+    expected = first_pass_overflow(demand, limits, batch_size=N_GRASPS)
+    assert 0 < np.sum(expected) < N_GRASPS // 2, demand
+    assert np.any(demand[~expected] > np.array(limits)), demand
+    np.testing.assert_array_equal(np.asarray(profiles.overflow), expected)
+    np.testing.assert_array_equal(np.asarray(profiles.demand)[~expected], demand[~expected])
 
 
 @pytest.mark.slow  # two more compiles; the host-side fallback is tested below by default

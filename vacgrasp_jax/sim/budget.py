@@ -1,16 +1,20 @@
 """List sizes per mesh: how much of the projection's static lists a mesh's grasps need.
 
-The projection (`projection`) lists, per grasp, the face clusters near the pad, the (face, spoke)
-crossings and the (face, profile sample) pairs, in lists of static size. What they need is set by
+The projection (`projection`) lists the face clusters near the pad, the (face, spoke) crossings and
+the (face, profile sample) pairs of a batch of grasps, each in one list of static size shared by the
+batch (its limit per grasp times the batch size, filled grasp after grasp). What they need is set by
 the face density within the pad's reach: a 5 cm Duplo brick scanned with 16k faces puts its whole
 mesh inside the pad's cylinder, a cracker box of the same face count a fraction of it. Global sizes
 either overflow on small dense meshes (every overflowing grasp is computed again, 4× larger) or
 waste work on large sparse ones. `with_budget` measures the demand of a mesh once, when it is
 loaded: the list sizes of `probe_grasps` random grasps (approach within 30° of the inward normal,
 wider than the usual 15–20° sampling cones), at generous limits, by the projection kernel itself.
-Each size is the largest demand seen with a margin, rounded up to a bucket 2ᵏ or 1.5 · 2ᵏ, so that
+As a batch shares its lists, each limit is a share, not the worst grasp's need: the mean demand
+plus `SPREAD` standard errors of the mean of a batch of `Settings.batch_size` random grasps (a
+batch of 32 needs more than 32 shares about once in 30,000 were the sums normal; a grasp that does
+not fit is recomputed at the fallback's limits), rounded up to a bucket 2ᵏ or 1.5 · 2ᵏ, so that
 meshes still share compiles (one program per face bucket and budget) while no list is more than
-1.5× the size it needs.
+1.5× the size it needs. On the YCB bench meshes the worst grasp needs 1.7–6× the mean.
 """
 
 from __future__ import annotations
@@ -27,10 +31,10 @@ from vacgrasp_jax.geometry import frame_from_approach
 from vacgrasp_jax.sim.projection import surface_profiles
 from vacgrasp_jax.types import DEFAULT_LIMITS, Gripper, Mesh, Settings
 
-# The probe's grasps and its margin over the largest demand it saw.
+# The probe's grasps, and the standard errors of a batch's mean demand a share holds above the mean.
 PROBE_GRASPS = 64
 PROBE_CONE = math.radians(30.0)
-MARGIN = 1.25
+SPREAD = 4.0
 # Smallest list sizes (a small, coarse mesh still needs room for one layer of samples).
 FLOOR = (16, 256, 1024)
 
@@ -67,14 +71,33 @@ def size_bucket(need: int) -> int:
     return 3 * size // 4 if size >= 8 and 3 * size // 4 >= need else size
 
 
-def budget_from_demand(demand: np.ndarray, n_clusters: int) -> tuple[int, int, int]:
-    """List sizes from measured demands (B, 3): the largest × `MARGIN`, at least `FLOOR`, rounded
-    up by `size_bucket`; clusters at most the mesh's `n_clusters`."""
+def budget_from_demand(
+    demand: np.ndarray, n_clusters: int, batch_size: int = Settings().batch_size
+) -> tuple[int, int, int]:
+    """Shares of the lists from measured demands (B, 3): the mean plus `SPREAD` standard errors
+    of the mean of `batch_size` grasps, at least `FLOOR`, rounded up by `size_bucket`; clusters
+    at most the mesh's `n_clusters`."""
     sizes = []
-    for column, floor in zip(np.asarray(demand).T, FLOOR):
-        sizes.append(size_bucket(max(int(math.ceil(float(column.max()) * MARGIN)), floor)))
+    for column, floor in zip(np.asarray(demand, float).T, FLOOR):
+        need = column.mean() + SPREAD * column.std() / math.sqrt(batch_size)
+        sizes.append(size_bucket(max(int(math.ceil(need)), floor)))
     sizes[0] = min(sizes[0], size_bucket(n_clusters))
     return tuple(sizes)
+
+
+def first_pass_overflow(
+    demand: np.ndarray, budget: tuple[int, int, int], batch_size: int = Settings().batch_size
+) -> np.ndarray:
+    """(B,) which grasps, with demands (B, 3) (`measure_demand`), overflow the first pass at the
+    limits `budget`, batch after batch of `batch_size` grasps as `grasp_quality` runs them: those
+    whose part of a list ends beyond their batch's list (the limit times `batch_size`)."""
+    demand = np.asarray(demand)
+    sizes = batch_size * np.asarray(budget)
+    over = np.zeros(len(demand), bool)
+    for start in range(0, len(demand), batch_size):
+        ends = np.cumsum(demand[start : start + batch_size], axis=0)
+        over[start : start + batch_size] = np.any(ends > sizes, axis=1)
+    return over
 
 
 def with_budget(
@@ -108,4 +131,11 @@ def with_budget(
     return dataclasses.replace(mesh, budget=budget_from_demand(demand, max(n_clusters, 1)))
 
 
-__all__ = ["DEFAULT_LIMITS", "budget_from_demand", "measure_demand", "size_bucket", "with_budget"]
+__all__ = [
+    "DEFAULT_LIMITS",
+    "budget_from_demand",
+    "first_pass_overflow",
+    "measure_demand",
+    "size_bucket",
+    "with_budget",
+]

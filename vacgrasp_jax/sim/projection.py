@@ -52,6 +52,7 @@ program (which XLA fuses into the gather). Frame transforms are written out elem
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -89,15 +90,18 @@ _HOPS = 16
 
 @struct.dataclass
 class FacesAlong:
-    """The faces crossing each spoke, one entry per (face, spoke) crossing of a batch (B, n),
-    without gradients: on its `spoke` the mesh's face `face` spans t ∈ [entry, exit] [m] (entry
-    `NO_HIT` for an unused slot). `triangles`, `centers` and `frames` are the mesh's triangles and
-    the grasps' frames, to move the few faces `follow_faces` meets into GCS."""
+    """The faces crossing each spoke, one entry per (face, spoke) crossing, in one list (n,) for
+    a batch, grasp after grasp, without gradients: on its `spoke` of grasp `grasp` the mesh's face
+    `face` spans t ∈ [entry, exit] [m] (entry `NO_HIT` for an unused slot); `ends` (B,) is where
+    each grasp's part of the list ends. `triangles`, `centers` and `frames` are the mesh's
+    triangles and the grasps' frames, to move the few faces `follow_faces` meets into GCS."""
 
     spoke: jax.Array
     entry: jax.Array
     exit: jax.Array
     face: jax.Array
+    grasp: jax.Array
+    ends: jax.Array
     triangles: jax.Array
     centers: jax.Array
     frames: jax.Array
@@ -116,9 +120,10 @@ class SurfaceProfiles:
       exits, entries: (B, n_spokes, n_profile) the radius [m] at which the farthest of those
         faces leaves the spoke (at most r_G) and the nearest enters it, where the hit is.
       faces: the faces crossing each spoke (`FacesAlong`), to follow the surface between samples.
-      demand: (B, 3) int, the sizes the cluster, crossing and sample lists needed (the last two
-        only counted as far as the earlier lists reached); see `Settings.max_*`.
-      overflow: (B,) bool, a list was too short: some demand exceeds its limit.
+      demand: (B, 3) int, each grasp's share of the cluster, crossing and sample lists (the
+        last two only counted as far as the earlier lists reached); see `Settings.max_*`.
+      overflow: (B,) bool, a grasp's part of a list did not fit: the batch's list (its limit
+        times B, filled grasp after grasp) was too short.
     """
 
     heights: jax.Array
@@ -132,12 +137,6 @@ class SurfaceProfiles:
     overflow: jax.Array
 
 
-def _rows(x: jax.Array, idx: jax.Array) -> jax.Array:
-    """Per-grasp gather: x (B, n, …), idx (B, k) → (B, k, …), as one flat gather."""
-    b, n = x.shape[:2]
-    return x.reshape(b * n, *x.shape[2:])[idx + n * jnp.arange(b, dtype=idx.dtype)[:, None]]
-
-
 def _scan(op, x: jax.Array) -> jax.Array:
     """Inclusive scan of `op` along axis 1. `lax.cumsum` and `lax.cummax` lower to a reduce-window
     on CPU, ~2.5× slower than this work-efficient tree on the lists' 2k–8k entries (integers, so
@@ -145,59 +144,71 @@ def _scan(op, x: jax.Array) -> jax.Array:
     return jax.lax.associative_scan(op, x, axis=1)
 
 
+# Scans along a whole list go row by row, over rows of this many entries, each row then offset by
+# the rows before: one scan along the ~10⁵ entries of a batch's list is several times slower on CPU.
+_ROW = 1024
+
+
+def _scan_list(op, x: jax.Array, identity: int) -> jax.Array:
+    """Inclusive scan of `op` (add or maximum, with its `identity`) along the 1-D list `x`."""
+    n = x.shape[0]
+    rows = -(-n // _ROW)
+    y = _scan(op, jnp.pad(x, (0, rows * _ROW - n), constant_values=identity).reshape(rows, -1))
+    if rows > 1:
+        before = _scan(op, y[None, :-1, -1])[0]
+        y = y.at[1:].set(op(y[1:], before[:, None]))
+    return y.reshape(-1)[:n]
+
+
+def _materialized(x: jax.Array) -> jax.Array:
+    """`x` (n,), written out as a scatter: XLA CPU fuses an elementwise producer into every
+    consumer, so a costly one read by a scan would be computed again at each of its levels (and
+    `optimization_barrier` is dropped before fusion there)."""
+    return jnp.zeros_like(x).at[jnp.arange(x.shape[0])].set(x, unique_indices=True)
+
+
+def _upto(running: jax.Array, ends: jax.Array) -> jax.Array:
+    """A running total (n,) (inclusive) read where each grasp's part of its list ends (B,)."""
+    ends = jnp.minimum(ends, running.shape[0])
+    return jnp.where(ends > 0, running[jnp.maximum(ends - 1, 0)], 0)
+
+
 def _compact(mask: jax.Array, size: int):
-    """Per grasp, the indices of the first `size` True entries of `mask` (B, n) in order, their
-    validity (B, size), and the number of True entries (B,) (more than `size`: some were dropped):
-    a running count and a scatter."""
-    b, n = mask.shape
-    rank = _scan(jnp.add, mask.astype(jnp.int32)) - 1
-    total = rank[:, -1] + 1
-    slot = jnp.where(mask & (rank < size), rank + size * jnp.arange(b)[:, None], b * size)
-    order = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), mask.shape)
-    idx = jnp.zeros(b * size, jnp.int32).at[slot.reshape(-1)].set(order.reshape(-1), mode="drop")
-    return idx.reshape(b, size), jnp.arange(size) < total[:, None], total
+    """The indices of the first `size` True entries of the 1-D `mask` in order, their validity
+    (size,), and the running count of True entries (n,) (inclusive; beyond `size`: dropped)."""
+    count = _scan_list(jnp.add, mask.astype(jnp.int32), 0)
+    slot = jnp.where(mask & (count <= size), count - 1, size)
+    n = mask.shape[0]
+    idx = jnp.zeros(size, jnp.int32).at[slot].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
+    return idx, jnp.arange(size) < count[-1], count
 
 
-def _compact_flat(mask: jax.Array, size: int):
-    """`_compact` over the whole batch, grasp after grasp: the flat indices (into `mask` (B, n)
-    raveled) of its first `size` True entries, their validity (size,), and where each row's
-    entries end in the list (B,) (the last: how many there are; beyond `size`: some of that
-    row's were dropped). Ranked row by row and offset by the rows before (one scan along a row
-    of B · n entries is several times slower on CPU)."""
-    b, n = mask.shape
-    rank = _scan(jnp.add, mask.astype(jnp.int32))
-    counts = rank[:, -1]
-    ends = jnp.cumsum(counts)
-    rank = rank - 1 + (ends - counts)[:, None]
-    slot = jnp.where(mask & (rank < size), rank, size).reshape(-1)
-    idx = jnp.zeros(size, jnp.int32).at[slot].set(jnp.arange(b * n, dtype=jnp.int32), mode="drop")
-    return idx, jnp.arange(size) < ends[-1], ends
+def _expand(counts: jax.Array, size: int, payload: jax.Array | None = None, payload_bits: int = 0):
+    """Lay items with `counts` (n,) out in `size` slots, item after item.
 
-
-def _expand(counts: jax.Array, payload: jax.Array, payload_bits: int, size: int):
-    """Per grasp, lay items with `counts` (B, n) out in `size` slots, item after item.
-
-    Returns each slot's item, that item's `payload` (B, n) (ints below 2**payload_bits), the slot's
-    rank within its item, the slots' validity, and the slots needed (B,) (more than `size`: some
-    did not fit). Each item with
-    a count writes (item, payload) into its first slot (a scatter-max) and a running max fills the
-    rest: cheaper on CPU than a binary search per slot, and the payload rides along.
+    Returns each slot's item, that item's `payload` (n,) (ints below 2**payload_bits; 0 without),
+    the slot's rank within its item, the slots' validity, and the running total of the counts
+    (n,) (inclusive: where each item's slots end; beyond `size`, some did not fit). Each item
+    with a count writes (item, payload) into its first slot (a scatter-max) and a running max
+    fills the rest: cheaper on CPU than a binary search per slot, and the payload rides along
+    (where the items leave it room in an int32).
     """
-    b, n = counts.shape
+    n = counts.shape[0]
     if n >= 2 ** (31 - payload_bits):
         raise ValueError(f"projection: {n} items do not fit beside {payload_bits} payload bits")
-    ends = _scan(jnp.add, counts)
+    keys = jnp.arange(n, dtype=jnp.int32) << payload_bits
+    if payload is not None:
+        keys = keys | payload.astype(jnp.int32)
+    counts, keys = _materialized(counts), _materialized(keys)
+    ends = _scan_list(jnp.add, counts, 0)
     starts = ends - counts
-    keys = (jnp.arange(n, dtype=jnp.int32) << payload_bits) | payload.astype(jnp.int32)
-    rows = size * jnp.arange(b, dtype=jnp.int32)[:, None]
-    first = jnp.where((counts > 0) & (starts < size), starts + rows, b * size)
-    packed = jnp.zeros(b * size, jnp.int32).at[first.reshape(-1)].max(keys.reshape(-1), mode="drop")
-    packed = _scan(jnp.maximum, packed.reshape(b, size))
+    first = jnp.where((counts > 0) & (starts < size), starts, size)
+    packed = jnp.zeros(size, jnp.int32).at[first].max(keys, mode="drop")
+    packed = _scan_list(jnp.maximum, packed, 0)
     item = packed >> payload_bits
-    rank = jnp.arange(size, dtype=jnp.int32) - _rows(starts, item)
-    total = ends[:, -1:]
-    valid = jnp.arange(size) < total
-    return item, packed & ((1 << payload_bits) - 1), rank, valid, total[:, 0]
+    rank = jnp.arange(size, dtype=jnp.int32) - starts[item]
+    valid = jnp.arange(size) < ends[-1]
+    return item, packed & ((1 << payload_bits) - 1), rank, valid, ends
 
 
 def _atan2(y: jax.Array, x: jax.Array) -> jax.Array:
@@ -248,8 +259,9 @@ def _gradient_along(coords, ux, uy):
 
 
 def _rows_in_gcs(rows: jax.Array, centers: jax.Array, frames: jax.Array):
-    """The nine GCS vertex coordinates (a_x, a_y, a_z, b_x, …, c_z), each (B, k), of the faces
-    whose WCS vertices are `rows` (B, k, 9)."""
+    """The nine GCS vertex coordinates (a_x, a_y, a_z, b_x, …, c_z), each (k, m), of the faces
+    whose WCS vertices are `rows` (k, m, 9), each row of faces in its own grasp's frame
+    (`centers` (k, 3), `frames` (k, 3, 3))."""
     coords = ()
     for v in range(3):
         coords += to_grasp_frames(centers, frames, *(rows[..., 3 * v + i] for i in range(3)))
@@ -257,30 +269,23 @@ def _rows_in_gcs(rows: jax.Array, centers: jax.Array, frames: jax.Array):
 
 
 def _faces_in_gcs(triangles: jax.Array, ids: jax.Array, centers: jax.Array, frames: jax.Array):
-    """`_rows_in_gcs` of faces `ids` (B, k): gathered from the mesh's `triangles` themselves."""
-    return _rows_in_gcs(triangles.reshape(-1, 9)[ids], centers, frames)
-
-
-def _clusters_in_gcs(mesh: Mesh, clusters: jax.Array, centers: jax.Array, frames: jax.Array):
-    """`_rows_in_gcs` of all faces of `clusters` (B, k), (B, 16 k) each: one gather of a
-    cluster's 16 faces as a row (a gather per face costs ~2× more on CPU)."""
-    b, k = clusters.shape
-    rows = mesh.triangles.reshape(-1, CLUSTER_SIZE * 9)[clusters]
-    return _rows_in_gcs(rows.reshape(b, k * CLUSTER_SIZE, 9), centers, frames)
+    """`_rows_in_gcs` of the faces `ids` (k,), each in its own grasp's frame: (k,) each, gathered
+    from the mesh's `triangles` themselves."""
+    rows = triangles.reshape(-1, 9)[ids][:, None]
+    return tuple(x[:, 0] for x in _rows_in_gcs(rows, centers, frames))
 
 
 def cull_faces(
     mesh: Mesh, centers: jax.Array, frames: jax.Array, gripper: Gripper, max_clusters: int
-) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """The faces of the clusters near each pad.
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """The clusters near each pad, listed grasp after grasp in one list for the batch of
+    `max_clusters` per grasp (a grasp may take more than its share where others take less).
 
-    Returns their indices in `mesh` (B, n) with n = 16 `max_clusters` (cluster after cluster, its
-    16 faces in order), their validity (B, n), and the number of clusters near the pad (B,) (more
-    than `max_clusters`: some were dropped).
+    Returns their indices in `mesh.cluster_radii` (K,), their grasps (K,) and their validity
+    (K,), and where each grasp's part of the list ends (B,) (beyond K: some were dropped).
     """
-    spheres = jnp.broadcast_to(
-        mesh.cluster_centers.T[:, None], (3, centers.shape[0], len(mesh.cluster_radii))
-    )
+    b = centers.shape[0]
+    spheres = jnp.broadcast_to(mesh.cluster_centers.T[:, None], (3, b, len(mesh.cluster_radii)))
     x, y, z = to_grasp_frames(centers, frames, *spheres)
     radii = mesh.cluster_radii
     near = (
@@ -289,14 +294,8 @@ def cull_faces(
         & (jnp.abs(z) <= gripper.band_height + radii)
     )
     n_clusters = radii.shape[0]
-    idx, ok, n_near = _compact(near, min(max_clusters, n_clusters))
-    ids = (idx[..., None] * CLUSTER_SIZE + jnp.arange(CLUSTER_SIZE, dtype=idx.dtype)).reshape(
-        idx.shape[0], -1
-    )
-    valid = (mesh.valid[ids.reshape(idx.shape + (CLUSTER_SIZE,))] & ok[..., None]).reshape(
-        ids.shape
-    )
-    return ids, valid, n_near
+    idx, ok, count = _compact(near.reshape(-1), b * min(max_clusters, n_clusters))
+    return idx % n_clusters, idx // n_clusters, ok, count.reshape(b, -1)[:, -1]
 
 
 def surface_profiles(
@@ -307,21 +306,26 @@ def surface_profiles(
     settings: Settings,
 ) -> SurfaceProfiles:
     """The surface profiles along every spoke for grasps at `centers` (B, 3) with `frames`
-    (B, 3, 3) (rows: GCS axes), at the list sizes of `settings`."""
+    (B, 3, 3) (rows: GCS axes), at the list sizes of `settings` (each list holds its limit times
+    B, shared by the batch)."""
     settings = settings.for_mesh(mesh)
     layout = pad_layout(gripper)
     n_spokes, n_profile = layout.n_spokes, len(layout.profile_radii)
     h, r_g = gripper.band_height, gripper.pad_radius
     step = profile_spacing(gripper)
     dtype = mesh.triangles.dtype
+    b = centers.shape[0]
     cos = jnp.asarray(np.cos(layout.spoke_angles), dtype)
     sin = jnp.asarray(np.sin(layout.spoke_angles), dtype)
-    ids, valid, n_clusters = cull_faces(mesh, centers, frames, gripper, settings.max_clusters)
+    clusters, grasp, listed, cluster_ends = cull_faces(
+        mesh, centers, frames, gripper, settings.max_clusters
+    )
     # The lists are integer bookkeeping: built without gradients, which reach only the heights.
     fixed = jax.lax.stop_gradient((centers, frames))
-    ax, ay, az, bx, by, bz, cx, cy, cz = _clusters_in_gcs(
-        mesh, ids[:, ::CLUSTER_SIZE] // CLUSTER_SIZE, *fixed
-    )
+    rows = mesh.triangles.reshape(-1, CLUSTER_SIZE, 9)[clusters]  # a cluster's 16 faces as a row
+    ax, ay, az, bx, by, bz, cx, cy, cz = _rows_in_gcs(rows, fixed[0][grasp], fixed[1][grasp])
+    ids = clusters[:, None] * CLUSTER_SIZE + jnp.arange(CLUSTER_SIZE, dtype=clusters.dtype)
+    valid = mesh.valid[ids] & listed[:, None]
 
     # Faces: turned towards the rays (clockwise seen from +z), within the band and the footprint.
     gx, gy = (ax + bx + cx) / 3, (ay + by + cy) / 3
@@ -362,17 +366,22 @@ def surface_profiles(
         around, n_spokes, jnp.clip(last.astype(jnp.int32) - first + 1, 0, n_spokes)
     )
     first = first % n_spokes
-    spoke_bits = (n_spokes - 1).bit_length()
-    face, first, rank, crossing, n_crossings = _expand(
-        jnp.where(usable, n_crossed, 0), first, spoke_bits, settings.max_crossings
+    face, first, rank, crossing, running = _expand(
+        jnp.where(usable, n_crossed, 0).reshape(-1),
+        b * settings.max_crossings,
+        first.reshape(-1),
+        (n_spokes - 1).bit_length(),
     )
+    crossing_ends = _upto(running, CLUSTER_SIZE * cluster_ends)  # after each grasp's faces
 
     # Crossings: the spoke's segment t·u, t ∈ [0, r_G], clipped by the face's three edges; an edge
     # (s → e) keeps cross(e − s, t·u − s) ≤ tol (clockwise), tol well outside the exact test's.
     spoke = (first + rank) % n_spokes
     ux, uy = cos[spoke], sin[spoke]
-    face_ids = _rows(ids, face)
-    ax, ay, _, bx, by, _, cx, cy, _ = _faces_in_gcs(mesh.triangles, face_ids, *fixed)
+    face_ids, grasp = ids.reshape(-1)[face], grasp[face // CLUSTER_SIZE]
+    ax, ay, _, bx, by, _, cx, cy, _ = _faces_in_gcs(
+        mesh.triangles, face_ids, fixed[0][grasp], fixed[1][grasp]
+    )
     corners = [(ax, ay), (bx, by), (cx, cy)]
     tol = 1e-4 * jnp.abs(_cross2(bx - ax, by - ay, cx - ax, cy - ay))
     t_min, t_max, outside = _clip_spoke(corners, ux, uy, r_g, tol)
@@ -382,6 +391,8 @@ def surface_profiles(
         entry=jnp.where(empty | (t_max <= t_min), NO_HIT, t_min),
         exit=t_max,
         face=face_ids,
+        grasp=grasp,
+        ends=jnp.minimum(crossing_ends, len(grasp)),
         triangles=mesh.triangles,
         centers=fixed[0],
         frames=fixed[1],
@@ -389,18 +400,16 @@ def surface_profiles(
     lo = jnp.maximum(jnp.ceil(t_min / step - 1e-3), 0).astype(jnp.int32)
     hi = jnp.minimum(jnp.floor(t_max / step + 1e-3), n_profile - 1).astype(jnp.int32)
     n_inside = jnp.where(empty, 0, jnp.maximum(hi - lo + 1, 0))
-    payload = (spoke << (n_profile - 1).bit_length()) | lo
-    pair, payload, rank, sampled, n_samples = _expand(
-        n_inside, payload, spoke_bits + (n_profile - 1).bit_length(), settings.max_samples
-    )
+    pair, _, rank, sampled, running = _expand(n_inside, b * settings.max_samples)
+    sample_ends = _upto(running, crossing_ends)
 
     # (face, sample) pairs: the exact test of `vertical_ray_heights`, then the lowest hit per sample.
-    spoke = payload >> (n_profile - 1).bit_length()
-    sample = (payload & ((1 << (n_profile - 1).bit_length()) - 1)) + rank
+    spoke, sample = spoke[pair], lo[pair] + rank
     r = jnp.asarray(profile_radii(gripper), dtype)[sample]
     px, py = r * cos[spoke], r * sin[spoke]
+    grasp = grasp[pair]
     a_x, a_y, a_z, b_x, b_y, b_z, c_x, c_y, c_z = _faces_in_gcs(
-        mesh.triangles, _rows(face_ids, pair), centers, frames
+        mesh.triangles, face_ids[pair], centers[grasp], frames[grasp]
     )
     twice_area = _cross2(b_x - a_x, b_y - a_y, c_x - a_x, c_y - a_y)
     inv = 1.0 / jnp.where(sampled & (twice_area < 0), twice_area, -1.0)
@@ -410,12 +419,10 @@ def surface_profiles(
     eps = 1e-6
     z = wa * a_z + wb * b_z + wc * c_z
     hit = sampled & (wa >= -eps) & (wb >= -eps) & (wc >= -eps) & (z >= -h) & (z <= h)
-    b = centers.shape[0]
     cells = n_spokes * n_profile
-    cell = spoke * n_profile + sample + cells * jnp.arange(b, dtype=jnp.int32)[:, None]
-    cell = jnp.where(hit, cell, b * cells).reshape(-1)
+    cell = jnp.where(hit, spoke * n_profile + sample + cells * grasp, b * cells)
     heights = jnp.full(b * cells, NO_HIT, dtype)
-    heights = heights.at[cell].min(jnp.where(hit, z, NO_HIT).reshape(-1), mode="drop")
+    heights = heights.at[cell].min(jnp.where(hit, z, NO_HIT), mode="drop")
 
     # The slope along the spoke, dz/dr, of the face(s) that gave each sample its height (both
     # faces where a sample lies on their shared edge), for the cliff test of `walk_spokes`.
@@ -425,7 +432,7 @@ def surface_profiles(
     )
     coords = (a_x, a_y, a_z, b_x, b_y, b_z, c_x, c_y, c_z)
     _, _, slope = _gradient_along(coords, cos[spoke], sin[spoke])
-    lowest = hit.reshape(-1) & (z.reshape(-1) == jax.lax.stop_gradient(heights)[cell])
+    lowest = hit & (z == jax.lax.stop_gradient(heights)[cell])
     winner = jnp.where(lowest, cell, b * cells)
     # Where each face enters and leaves the spoke (the crossings' clip, exact), around the sample.
     corners = [(a_x, a_y), (b_x, b_y), (c_x, c_y)]
@@ -435,12 +442,12 @@ def surface_profiles(
     # nearest entry (no hit: the fill, an entry and exit no surface has).
     columns = (slope, -slope, -exit_, entry)
     bounds = jnp.full((b * cells, 4), _MAX_SLOPE, dtype)
-    bounds = bounds.at[winner].min(jnp.stack([x.reshape(-1) for x in columns], 1), mode="drop")
+    bounds = bounds.at[winner].min(jnp.stack(columns, 1), mode="drop")
     slope_min, slope_max, exits, entries = bounds[:, 0], -bounds[:, 1], -bounds[:, 2], bounds[:, 3]
     shape = (b, n_spokes, n_profile)
     heights = heights.reshape(shape)
-    demand = jnp.stack([n_clusters, n_crossings, n_samples], axis=1)
-    limits = (settings.max_clusters, settings.max_crossings, settings.max_samples)
+    ends = jnp.stack([cluster_ends, crossing_ends, sample_ends], axis=1)
+    sizes = jnp.array([len(clusters), len(face_ids), len(pair)], jnp.int32)
     return SurfaceProfiles(
         heights=heights,
         hits=heights < NO_HIT,
@@ -449,8 +456,8 @@ def surface_profiles(
         exits=exits.reshape(shape),
         entries=entries.reshape(shape),
         faces=faces_along,
-        demand=demand,
-        overflow=jnp.any(demand > jnp.array(limits, jnp.int32), axis=1),
+        demand=jnp.diff(ends, axis=0, prepend=0),
+        overflow=jnp.any(ends > sizes, axis=1),
     )
 
 
@@ -477,33 +484,32 @@ _BLOCK = 1024
 def _faces_ahead(faces: FacesAlong, spans) -> tuple[_Listed, jax.Array]:
     """The crossings that overlap one of the `spans` (lo, hi, going), (B, n_spokes) each: those
     on a spoke `going` that meet its part [lo, hi]. Listed in order, grasp after grasp, into one
-    list for the batch a third as long as its crossings' (the walks of a grasp need at most
-    ~1,800 of 2,048–8,192 on the YCB bench meshes, so a grasp may take more than its share where
-    others take less), and moved into GCS. Returns them and (B,) whether some of a grasp's did
-    not fit."""
-    b, n_spokes = spans[0][0].shape
-    n = faces.spoke.shape[1]
+    list a third as long as the crossings' (the walks of a grasp need at most ~1,800 of
+    2,048–8,192 on the YCB bench meshes), and moved into GCS. Returns them and (B,) whether some
+    of a grasp's did not fit."""
+    n_spokes = spans[0][0].shape[1]
+    cell = faces.spoke + n_spokes * faces.grasp
     ahead = False
     for lo, hi, going in spans:
-        lo_c, hi_c, going_c = (_rows(x, faces.spoke) for x in (lo, hi, going))
+        lo_c, hi_c, going_c = (x.reshape(-1)[cell] for x in (lo, hi, going))
         ahead = ahead | (going_c & (faces.entry <= hi_c) & (faces.exit > lo_c))
-    size = _BLOCK * -(-max(b * n // 3, 1) // _BLOCK)
-    idx, listed, ends = _compact_flat(ahead, size)
-    entry, exit_, spoke, face = (
-        x.reshape(-1)[idx] for x in (faces.entry, faces.exit, faces.spoke, faces.face)
+    size = _BLOCK * -(-max(len(cell) // 3, 1) // _BLOCK)
+    idx, listed, count = _compact(ahead, size)
+    entry, exit_, spoke, face, grasp = (
+        x[idx] for x in (faces.entry, faces.exit, faces.spoke, faces.face, faces.grasp)
     )
     entry = jnp.where(listed, entry, NO_HIT)
     # Each face's height along its spoke: z0 + slope · (t − entry).
-    grasp = idx // n
-    rows = faces.triangles.reshape(-1, 9)[face][:, None]
-    coords = [x[:, 0] for x in _rows_in_gcs(rows, faces.centers[grasp], faces.frames[grasp])]
+    coords = _faces_in_gcs(faces.triangles, face, faces.centers[grasp], faces.frames[grasp])
     ax, ay, az = coords[:3]
     angle = spoke.astype(ax.dtype) * (2 * math.pi / n_spokes)
     ux, uy = jnp.cos(angle), jnp.sin(angle)
     grad_x, grad_y, slope = _gradient_along(coords, ux, uy)
     z0 = az + grad_x * (entry * ux - ax) + grad_y * (entry * uy - ay)
-    listed = _Listed(entry, exit_, z0, slope, spoke + n_spokes * grasp, jnp.minimum(ends[-1], size))
-    return listed, ends > size
+    listed = _Listed(
+        entry, exit_, z0, slope, spoke + n_spokes * grasp, jnp.minimum(count[-1], size)
+    )
+    return listed, _upto(count, faces.ends) > size
 
 
 def _walk_faces(listed: _Listed, start, height, limit, band, jump, going, hops, fronts=True):
@@ -512,21 +518,21 @@ def _walk_faces(listed: _Listed, start, height, limit, band, jump, going, hops, 
     for (one pass over the list per hop less)."""
     b, n_spokes = start.shape
     cells = b * n_spokes
-    columns = (listed.entry, listed.exit, listed.z0, listed.slope, listed.cell)
     low, high = band
     eps = 1e-6
-    n_blocks = (listed.count + _BLOCK - 1) // _BLOCK
 
-    def fold(fn, init):
-        # fn(acc, offset, entry, exit, z0, slope, cell) over the filled blocks of the list.
-        def block(i, acc):
-            at = i * _BLOCK
-            return fn(acc, at, *(jax.lax.dynamic_slice_in_dim(x, at, _BLOCK) for x in columns))
-
-        return jax.lax.fori_loop(0, n_blocks, block, init)
-
-    def hop(state):
+    def hop(listed, state):
         n, r, z, arc, going = state
+        columns = (listed.entry, listed.exit, listed.z0, listed.slope, listed.cell)
+
+        def fold(fn, init):
+            # fn(acc, offset, entry, exit, z0, slope, cell) over the filled blocks of the list.
+            def block(i, acc):
+                at = i * _BLOCK
+                return fn(acc, at, *(jax.lax.dynamic_slice_in_dim(x, at, _BLOCK) for x in columns))
+
+            return jax.lax.fori_loop(0, (listed.count + _BLOCK - 1) // _BLOCK, block, init)
+
         r_flat = r.reshape(-1)
 
         def keys(entry, exit_, z0, slope, cell):
@@ -587,7 +593,7 @@ def _walk_faces(listed: _Listed, start, height, limit, band, jump, going, hops, 
     # A loop, not unrolled: XLA would fuse each hop's arithmetic into the next one's gathers.
     _, r, z, arc, _ = jax.lax.while_loop(
         lambda state: (state[0] < hops) & jnp.any(state[4]),
-        hop,
+        functools.partial(hop, listed),
         (0, start, height, jnp.zeros_like(start), going),
     )
     return r, z, arc
