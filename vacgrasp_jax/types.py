@@ -173,8 +173,11 @@ class Settings:
       max_clusters: face clusters (16 faces each) kept per grasp after culling to the pad's cylinder.
       max_crossings: (face, spoke) crossings listed per grasp (see `projection`).
       max_samples: (face, profile sample) pairs ray-tested per grasp.
-        The three list sizes default to None: sized from the mesh (`Mesh.budget`, measured when a
-        mesh file is loaded, see `budget`), else `DEFAULT_LIMITS`. A number given here wins.
+        Each is a grasp's share: a batch's grasps share one list of B times it, filled grasp
+        after grasp, so a grasp may need more where the others need less (grasps alike in one
+        batch, e.g. many rolls of one contact on a dense spot, are more often redone). The three
+        default to None: sized from the mesh (`Mesh.budget`, measured when a mesh file is
+        loaded, see `budget`), else `DEFAULT_LIMITS`. A number given here wins.
       fallback_factor: a grasp that overflows one of the three limits is recomputed with all of them
         this many times larger; only if that overflows too is `overflow` set.
       batch_size: grasps evaluated together inside `lax.map` for batched calls.

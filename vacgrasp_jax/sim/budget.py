@@ -14,7 +14,8 @@ plus `SPREAD` standard errors of the mean of a batch of `Settings.batch_size` ra
 batch of 32 needs more than 32 shares about once in 30,000 were the sums normal; a grasp that does
 not fit is recomputed at the fallback's limits), rounded up to a bucket 2ᵏ or 1.5 · 2ᵏ, so that
 meshes still share compiles (one program per face bucket and budget) while no list is more than
-1.5× the size it needs. On the YCB bench meshes the worst grasp needs 1.7–6× the mean.
+1.5× the size it needs. On the YCB bench meshes the worst of 256 grasps needs 1.2–5.8× the mean
+(median 1.8) of clusters, 1.3–4.4× of crossings and 1.0–2.2× of samples.
 """
 
 from __future__ import annotations

@@ -14,10 +14,11 @@ For one grasp, in the gripper frame (GCS: origin at the contact point, +z the ap
    the face's three edges), and each (face, sample) pair gets the exact vertical ray–triangle test
    of `geometry.vertical_ray_heights`; the lowest hit per sample is kept (a scatter-min). Work is
    set by the faces under the pad (about one pair per sample), not by the mesh size, and the lists
-   are conservative: a sample the exact test accepts is always listed. The lists have static sizes
-   (`Settings.max_crossings`, `max_samples`); a grasp that overflows one of them is recomputed with
-   every limit `Settings.fallback_factor` times larger, and `overflow` is set only when that
-   overflows too.
+   are conservative: a sample the exact test accepts is always listed. Each list serves a whole
+   batch of grasps, filled grasp after grasp, with a static size: the batch size times its limit
+   (`Settings.max_clusters`, `max_crossings`, `max_samples`, a grasp's share); a grasp whose part
+   does not fit is recomputed with every limit `Settings.fallback_factor` times larger, and
+   `overflow` is set only when that overflows too.
 3. The band (2) is anchored at the pad centre: the gripper moves along the approach until the pad
    centre touches the surface at height h₀ (h₀ = 0 when the contact point lies on the surface), and a
    pad point reaches the surface only where |h − h₀| ≤ H. Contact along a spoke ends, for the rest
