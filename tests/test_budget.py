@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from vacgrasp_jax import load_folder, to_trimesh
+from vacgrasp_jax.sim import budget
 from vacgrasp_jax.sim.budget import (
     PROBE_GRASPS,
     budget_from_demand,
@@ -19,6 +20,8 @@ from vacgrasp_jax.sim.budget import (
     measure_demand,
     size_bucket,
 )
+from vacgrasp_jax.types import DEFAULT_LIMITS
+from vacgrasp_jax.world.objects import default_objects
 from vacgrasp_jax.world.sampling import sample_surface_grasps
 
 
@@ -47,6 +50,19 @@ def test_a_batch_overflows_from_the_grasp_whose_part_ends_beyond_its_list():
     np.testing.assert_array_equal(over, [False, False, False, False, True])
     over = first_pass_overflow(demand, (20, 40, 60), batch_size=5)  # crossings end at 200, 201
     np.testing.assert_array_equal(over, [False, False, True, True, True])
+
+
+def test_the_probe_counts_again_at_its_larger_limits_where_the_first_overflow(monkeypatch):
+    mesh = default_objects()["torus"]
+    centers, approaches = sample_surface_grasps(to_trimesh(mesh), 16, seed=3)
+    exact = measure_demand(mesh, centers, approaches)
+    assert np.all(exact > 0)
+    tiny = tuple(int(x) for x in exact.mean(axis=0) // 2)  # the grasps need twice as much
+    monkeypatch.setattr(budget, "PROBE_LIMITS", (tiny,))
+    cut = measure_demand(mesh, centers, approaches)
+    assert np.any(cut != exact)  # the later grasps' counts, cut short
+    monkeypatch.setattr(budget, "PROBE_LIMITS", (tiny, DEFAULT_LIMITS))
+    np.testing.assert_array_equal(measure_demand(mesh, centers, approaches), exact)
 
 
 def test_first_pass_overflow_is_below_one_percent_on_every_fixture_mesh(ycb_fixture_dir):

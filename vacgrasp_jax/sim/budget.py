@@ -43,7 +43,13 @@ FLOOR = (16, 256, 1024)
 @functools.partial(jax.jit, static_argnames=("gripper", "settings"))
 def _demand(mesh, centers, approaches, gripper, settings):
     frames = jax.vmap(frame_from_approach)(approaches)
-    return surface_profiles(mesh, centers, frames, gripper, settings).demand
+    profiles = surface_profiles(mesh, centers, frames, gripper, settings)
+    return profiles.demand, jnp.any(profiles.overflow)
+
+
+# The probe's limits, 4× `DEFAULT_LIMITS`, else 16×: the grasps share their lists, so 4× holds the
+# Duplo's (mean needs 1.8×, 1.0× and 0.7×) at a quarter of 16×'s work (0.1 s a mesh, not 0.35 s).
+PROBE_LIMITS = tuple(tuple(k * x for x in DEFAULT_LIMITS) for k in (4, 16))
 
 
 def measure_demand(
@@ -52,18 +58,22 @@ def measure_demand(
     approaches: np.ndarray,
     gripper: Gripper = Gripper(),
 ) -> np.ndarray:
-    """(B, 3) the cluster, crossing and sample list sizes the grasps need, counted at 16× the
-    default limits (a count beyond those is a lower bound)."""
-    probe = Settings(fallback_factor=16).fallback()
-    return np.asarray(
-        _demand(
-            dataclasses.replace(mesh, budget=None),  # the probe's limits: one program either way
-            jnp.asarray(centers, jnp.float32),
-            jnp.asarray(approaches, jnp.float32),
-            gripper,
-            probe,
-        )
+    """(B, 3) the cluster, crossing and sample list sizes the grasps need, counted with the
+    grasps' lists shared at 4× the default limits, else 16× (where even those overflow, counts
+    of the grasps that did not fit are lower bounds)."""
+    args = (
+        dataclasses.replace(mesh, budget=None),  # the probe's limits: one program either way
+        jnp.asarray(centers, jnp.float32),
+        jnp.asarray(approaches, jnp.float32),
+        gripper,
     )
+    for limits in PROBE_LIMITS:
+        names = ("max_clusters", "max_crossings", "max_samples")
+        settings = Settings(fallback_factor=1, **dict(zip(names, limits)))
+        demand, overflow = _demand(*args, settings)
+        if not overflow:
+            break
+    return np.asarray(demand)
 
 
 def size_bucket(need: int) -> int:
