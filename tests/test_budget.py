@@ -1,7 +1,8 @@
 """List sizes per mesh (`sim.budget`): the buckets, and first-pass overflow on the YCB fixture meshes.
 
 Compile budget: the fixture meshes share the 4096-face bucket, and every demand is counted by the
-probe's own program (`measure_demand`, 64 grasps a call), so the module compiles it once.
+probe's own program (`measure_demand`, 64 grasps a call), so the module compiles it once; the
+probe's retry at larger limits compiles three small programs more (16 grasps on the torus).
 """
 
 from __future__ import annotations
