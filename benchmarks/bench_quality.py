@@ -680,9 +680,7 @@ def stages(args) -> None:
     rounds = _Rounds()
     # Where a chunk's grasps share their lists (one per chunk, `FacesAlong.grasp`), the profiles
     # stay in chunks between the two stages.
-    shared = "grasp" in getattr(projection, "FacesAlong", object).__dict__.get(
-        "__dataclass_fields__", {}
-    )
+    shared = "grasp" in getattr(getattr(projection, "FacesAlong", None), "__dataclass_fields__", {})
     profile = rounds.first("profiles", _chunked(profiles, chunk, merge=not shared), mesh, *grasps)
     rounds.first("walk", _chunked(walk, chunk, split=not shared), mesh, profile)
     pad = rounds.first("pads", _chunked(pads, chunk), mesh, *grasps)

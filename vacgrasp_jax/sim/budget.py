@@ -67,10 +67,9 @@ def measure_demand(
         jnp.asarray(approaches, jnp.float32),
         gripper,
     )
+    names = ("max_clusters", "max_crossings", "max_samples")
     for limits in PROBE_LIMITS:
-        names = ("max_clusters", "max_crossings", "max_samples")
-        settings = Settings(fallback_factor=1, **dict(zip(names, limits)))
-        demand, overflow = _demand(*args, settings)
+        demand, overflow = _demand(*args, Settings(fallback_factor=1, **dict(zip(names, limits))))
         if not overflow:
             break
     return np.asarray(demand)

@@ -53,7 +53,6 @@ program (which XLA fuses into the gather). Frame transforms are written out elem
 
 from __future__ import annotations
 
-import functools
 import math
 
 import jax
@@ -94,7 +93,7 @@ class FacesAlong:
     """The faces crossing each spoke, one entry per (face, spoke) crossing, in one list (n,) for
     a batch, grasp after grasp, without gradients: on its `spoke` of grasp `grasp` the mesh's face
     `face` spans t ∈ [entry, exit] [m] (entry `NO_HIT` for an unused slot); `ends` (B,) is where
-    each grasp's part of the list ends. `triangles`, `centers` and `frames` are the mesh's
+    each grasp's part of the list ends (beyond n: some did not fit). `triangles`, `centers` and `frames` are the mesh's
     triangles and the grasps' frames, to move the few faces `follow_faces` meets into GCS."""
 
     spoke: jax.Array
@@ -140,8 +139,8 @@ class SurfaceProfiles:
 
 def _scan(op, x: jax.Array) -> jax.Array:
     """Inclusive scan of `op` along axis 1. `lax.cumsum` and `lax.cummax` lower to a reduce-window
-    on CPU, ~2.5× slower than this work-efficient tree on the lists' 2k–8k entries (integers, so
-    the order of additions does not matter)."""
+    on CPU, ~2.5× slower than this work-efficient tree on rows of 2k–8k entries (integers, so the
+    order of additions does not matter)."""
     return jax.lax.associative_scan(op, x, axis=1)
 
 
@@ -393,7 +392,7 @@ def surface_profiles(
         exit=t_max,
         face=face_ids,
         grasp=grasp,
-        ends=jnp.minimum(crossing_ends, len(grasp)),
+        ends=crossing_ends,
         triangles=mesh.triangles,
         centers=fixed[0],
         frames=fixed[1],
@@ -519,21 +518,21 @@ def _walk_faces(listed: _Listed, start, height, limit, band, jump, going, hops, 
     for (one pass over the list per hop less)."""
     b, n_spokes = start.shape
     cells = b * n_spokes
+    columns = (listed.entry, listed.exit, listed.z0, listed.slope, listed.cell)
     low, high = band
     eps = 1e-6
+    n_blocks = (listed.count + _BLOCK - 1) // _BLOCK
 
-    def hop(listed, state):
+    def fold(fn, init):
+        # fn(acc, offset, entry, exit, z0, slope, cell) over the filled blocks of the list.
+        def block(i, acc):
+            at = i * _BLOCK
+            return fn(acc, at, *(jax.lax.dynamic_slice_in_dim(x, at, _BLOCK) for x in columns))
+
+        return jax.lax.fori_loop(0, n_blocks, block, init)
+
+    def hop(state):
         n, r, z, arc, going = state
-        columns = (listed.entry, listed.exit, listed.z0, listed.slope, listed.cell)
-
-        def fold(fn, init):
-            # fn(acc, offset, entry, exit, z0, slope, cell) over the filled blocks of the list.
-            def block(i, acc):
-                at = i * _BLOCK
-                return fn(acc, at, *(jax.lax.dynamic_slice_in_dim(x, at, _BLOCK) for x in columns))
-
-            return jax.lax.fori_loop(0, (listed.count + _BLOCK - 1) // _BLOCK, block, init)
-
         r_flat = r.reshape(-1)
 
         def keys(entry, exit_, z0, slope, cell):
@@ -594,7 +593,7 @@ def _walk_faces(listed: _Listed, start, height, limit, band, jump, going, hops, 
     # A loop, not unrolled: XLA would fuse each hop's arithmetic into the next one's gathers.
     _, r, z, arc, _ = jax.lax.while_loop(
         lambda state: (state[0] < hops) & jnp.any(state[4]),
-        functools.partial(hop, listed),
+        hop,
         (0, start, height, jnp.zeros_like(start), going),
     )
     return r, z, arc
