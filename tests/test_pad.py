@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from vacgrasp_jax.sim.pad import pad_layout, rest_vertices, vertex_index
+from vacgrasp_jax.sim.pad import pad_layout, rest_vertices, triangle_corners, vertex_index
 from vacgrasp_jax.types import Gripper
 
 
@@ -118,6 +118,21 @@ def test_pad_layout_is_cached_per_gripper():
 )
 def test_custom_pad_layout(kwargs, n_spokes, n_inner, n_outer):
     _check_layout(Gripper(**kwargs), n_spokes, n_inner, n_outer)
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{}, dict(vacuum_radius=0.010, pad_radius=0.015), dict(spoke_step=math.pi / 8)]
+)
+def test_triangle_corners_read_the_layout(kwargs):
+    """The grid's slices give each triangle's corners in the layout's order: `values[triangles]`,
+    bit for bit, for per-vertex values with trailing axes and without."""
+    gripper = Gripper(**kwargs)
+    layout = pad_layout(gripper)
+    values = np.random.default_rng(0).normal(size=(layout.n_vertices, 3)).astype(np.float32)
+    for x in (values, values[:, 0]):
+        corners = triangle_corners(x, gripper)
+        for k in range(3):
+            np.testing.assert_array_equal(np.asarray(corners[k]), x[layout.triangles[:, k]])
 
 
 def test_custom_gripper_scales_the_pad():

@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
@@ -151,6 +152,34 @@ def _pad_layout(gripper: Gripper) -> PadLayout:
 
     in_vacuum = np.all(arc_length[triangles] <= r_v * (1 + 1e-9), axis=1)
     return PadLayout(spoke_angles, ring_arcs, profile_radii, arc_length, triangles, in_vacuum)
+
+
+def triangle_corners(values: jax.Array, gripper: Gripper | GripperDesign):
+    """`values[layout.triangles]` as its three corners: for per-vertex `values` (n_vertices, …),
+    the first, second and third corner's value of every pad triangle, (n_triangles, …) each.
+
+    Read off the spoke × ring grid by slices and a turn to the next spoke, in the layout's order
+    (the centre's fan, then ring after ring its two triangles per spoke): under `vmap` a gather
+    by the triangles' indices is an element-by-element loop on CPU, ~2× slower for the grasp
+    matrix. The same values, bit for bit.
+    """
+    layout = pad_layout(gripper)
+    center = values[0]
+    grid = values[1:].reshape(layout.n_spokes, layout.n_rings, *values.shape[1:])
+    grid = jnp.moveaxis(grid, 1, 0)  # (rings, spokes, …)
+    turn = lambda x: jnp.roll(x, -1, axis=1)  # noqa: E731 (the next spoke's)
+    first_ring, inner, outer = grid[:1], grid[:-1], grid[1:]
+
+    def in_order(fan, first, second):
+        # The fan's triangle per spoke, then per ring the spoke's (a, b, c) and (a, c, d).
+        pairs = jnp.stack([first, second], axis=1).reshape(-1, *first.shape[1:])
+        return jnp.concatenate([fan, pairs]).reshape(-1, *values.shape[1:])
+
+    return (
+        in_order(jnp.broadcast_to(center, first_ring.shape), inner, inner),
+        in_order(first_ring, outer, turn(outer)),
+        in_order(turn(first_ring), turn(outer), turn(inner)),
+    )
 
 
 def rest_vertices(spoke_angles: np.ndarray, ring_arcs: np.ndarray) -> np.ndarray:

@@ -61,7 +61,13 @@ import numpy as np
 from flax import struct
 
 from vacgrasp_jax.geometry import NO_HIT, frame_from_approach, to_grasp_frames
-from vacgrasp_jax.sim.pad import pad_layout, profile_radii, profile_spacing, ring_arcs
+from vacgrasp_jax.sim.pad import (
+    pad_layout,
+    profile_radii,
+    profile_spacing,
+    ring_arcs,
+    triangle_corners,
+)
 from vacgrasp_jax.types import Gripper, Mesh, PadContact, Settings
 from vacgrasp_jax.world.meshes import CLUSTER_SIZE
 
@@ -888,14 +894,14 @@ def _pads(
         axis=1,
     )
     vertex_contact = jnp.concatenate([center_in[:, None], contact.reshape(b, -1)], axis=1)
-    tri = jnp.asarray(layout.triangles)
+    corners = jax.vmap(lambda x: triangle_corners(x, gripper))(vertex_contact)
     return PadContact(
         vertices=vertices,
         vertex_contact=vertex_contact,
         arc_length=jnp.broadcast_to(
             jnp.asarray(layout.arc_length, centers.dtype), (b, layout.n_vertices)
         ),
-        triangle_contact=jnp.all(vertex_contact[:, tri], axis=2),
+        triangle_contact=corners[0] & corners[1] & corners[2],
         in_vacuum=jnp.broadcast_to(jnp.asarray(layout.in_vacuum), (b, layout.n_triangles)),
         frame=frames,
         center=centers,

@@ -18,11 +18,10 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from vacgrasp_jax.geometry import normalize, safe_norm
-from vacgrasp_jax.sim.pad import pad_layout
+from vacgrasp_jax.sim.pad import triangle_corners
 from vacgrasp_jax.types import Gripper, PadContact
 
 
@@ -58,9 +57,8 @@ def grasp_matrix(pad: PadContact, gripper: Gripper = Gripper()) -> GraspMatrix:
     differentiable on degenerate (masked) triangles. The inward normal of a contact triangle points
     along +z for a flat contact, by the pad's winding.
     """
-    tri = pad_layout(gripper).triangles
-    corners = pad.vertices[np.asarray(tri)]  # (n_tri, 3, 3)
-    area_normal = 0.5 * jnp.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    a, b, c = triangle_corners(pad.vertices, gripper)  # (n_tri, 3) each
+    area_normal = 0.5 * jnp.cross(b - a, c - a)
     contact = pad.triangle_contact
     area_normal = jnp.where(contact[:, None], area_normal, 0.0)
     areas = safe_norm(area_normal)
@@ -78,7 +76,7 @@ def grasp_matrix(pad: PadContact, gripper: Gripper = Gripper()) -> GraspMatrix:
     fx = pressure * (ax + mu * ay)  # (18)
     fy = pressure * (ay + mu * ax)  # (19)
     fz = pressure * az  # (20)
-    arm_x, arm_y = rotate(jnp.mean(corners, axis=1))
+    arm_x, arm_y = rotate((a + b + c) / 3)
     tz = arm_x * fy - arm_y * fx  # (21): (r × (f_x + f_y))·z
     matrix = jnp.stack([fx, fy, fz, tz]) / gripper.pad_area
     return GraspMatrix(matrix, contact, pressure, areas, jnp.sum(areas), vacuum_area, axis)
