@@ -99,8 +99,9 @@ class FacesAlong:
     """The faces crossing each spoke, one entry per (face, spoke) crossing, in one list (n,) for
     a batch, grasp after grasp, without gradients: on its `spoke` of grasp `grasp` the mesh's face
     `face` spans t ∈ [entry, exit] [m] (entry `NO_HIT` for an unused slot); `ends` (B,) is where
-    each grasp's part of the list ends (beyond n: some did not fit). `triangles`, `centers` and `frames` are the mesh's
-    triangles and the grasps' frames, to move the few faces `follow_faces` meets into GCS."""
+    each grasp's part of the list ends (beyond n: some did not fit). `triangles`, `centers` and
+    `frames` are the mesh's triangles and the grasps' frames, to move the few faces
+    `follow_faces` meets into GCS."""
 
     spoke: jax.Array
     entry: jax.Array

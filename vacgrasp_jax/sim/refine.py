@@ -49,7 +49,6 @@ import optax
 from flax import struct
 
 from vacgrasp_jax.geometry import frame_from_approach, map_chunks, normalize
-from vacgrasp_jax.sim.pad import triangle_corners
 from vacgrasp_jax.sim.projection import project_pads
 from vacgrasp_jax.sim.quality import _from_pad
 from vacgrasp_jax.types import Gripper, Mesh, Settings
@@ -95,12 +94,9 @@ def _chunk_quality(mesh, centers, approaches, gripper, settings) -> SurfaceQuali
 
     def one(pad):
         details = _from_pad(pad, gripper, settings)
-        # Inward normal in GCS: Σ A n over contact triangles in Reg.V (G's columns are p A n / A^G
-        # before the friction terms, so recompute from the pad's triangles).
-        a, b, c = triangle_corners(pad.vertices, gripper)
-        area_normal = 0.5 * jnp.cross(b - a, c - a)
+        # Inward normal in GCS: Σ A n over contact triangles in Reg.V.
         use = (details.matrix.contact & pad.in_vacuum)[:, None]
-        n_gcs = jnp.sum(jnp.where(use, area_normal, 0.0), axis=0)
+        n_gcs = jnp.sum(jnp.where(use, details.matrix.area_normals, 0.0), axis=0)
         n_gcs = jnp.where(jnp.any(use), n_gcs, jnp.array([0.0, 0.0, 1.0], n_gcs.dtype))
         normal = normalize(pad.frame.T @ n_gcs)
         hit = pad.vertex_contact[0]

@@ -34,6 +34,8 @@ class GraspMatrix:
         the pad area, zero for triangles out of contact (forces unit-free, τ_z in m).
       contact: (n_triangles,) bool, triangle in contact (its weight is free in the QP).
       pressure: () p of (17), in [0, 1].
+      area_normals: (n_triangles, 3) A·n of each triangle in the pad frame [m²] (0 out of
+        contact), n its inward normal.
       areas: (n_triangles,) triangle areas [m²] (0 out of contact).
       contact_area: () total contact area [m²].
       vacuum_area: () A^cov, contact area inside Reg.V [m²] (5).
@@ -43,6 +45,7 @@ class GraspMatrix:
     matrix: jax.Array
     contact: jax.Array
     pressure: jax.Array
+    area_normals: jax.Array
     areas: jax.Array
     contact_area: jax.Array
     vacuum_area: jax.Array
@@ -79,7 +82,9 @@ def grasp_matrix(pad: PadContact, gripper: Gripper = Gripper()) -> GraspMatrix:
     arm_x, arm_y = rotate((a + b + c) / 3)
     tz = arm_x * fy - arm_y * fx  # (21): (r × (f_x + f_y))·z
     matrix = jnp.stack([fx, fy, fz, tz]) / gripper.pad_area
-    return GraspMatrix(matrix, contact, pressure, areas, jnp.sum(areas), vacuum_area, axis)
+    return GraspMatrix(
+        matrix, contact, pressure, area_normal, areas, jnp.sum(areas), vacuum_area, axis
+    )
 
 
 # Below this net tangential area (a fraction of the contact area) the contact has no direction of
