@@ -49,7 +49,7 @@ def test_wilson_interval_known_values():
 
 
 def test_suctionnet_rows_are_in_the_camera_frame():
-    pose = ViewConfig().pose().astype(np.float64)  # looking straight down from 0.65 m
+    pose = ViewConfig(height=0.65).pose().astype(np.float64)  # straight down from 0.65 m
     grasps = RankedGrasps(
         points=np.array([[0.1, 0.2, 0.05]]),
         approaches=np.array([[0.0, 0.0, -1.0]]),

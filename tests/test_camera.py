@@ -166,7 +166,8 @@ def test_box_depth_is_exact():
 def test_faces_behind_the_camera_and_crossing_the_near_plane():
     """Inside a closed room every wall triangle crosses the near plane or lies behind the camera,
     and a tilted plate in front of the lens crosses it: the depth is the first surface along each
-    ray at or beyond `near` (plate front, plate back, or the room's wall)."""
+    ray (plate front or the room's wall), and 0 where that surface is nearer than `near`: the
+    plate's part in front of the near plane hides the wall behind it, as on a real sensor."""
     lo, hi = np.array([-1.0, -1.2, -0.4]), np.array([1.1, 0.9, 1.3])
     eye = np.array([0.2, 0.1, 0.3])
     pose = look_at(eye, [1.0, 0.6, 0.0])
@@ -193,7 +194,7 @@ def test_faces_behind_the_camera_and_crossing_the_near_plane():
     rays = _rays(pose)
     _, wall = _slab(eye, rays, lo, hi)
     front, back = _slab(eye, rays, plate_lo, plate_hi, plate_pose)
-    expected = np.where(front >= CAMERA.near, front, np.where(back >= CAMERA.near, back, wall))
+    expected = np.where(np.isnan(front), wall, np.where(front >= CAMERA.near, front, 0.0))
     # Rays grazing the plate's rim or its crossing of the near plane may go either way.
     grown = _slab(eye, rays, plate_lo - 1e-5, plate_hi + 1e-5, plate_pose)
     shrunk = _slab(eye, rays, plate_lo + 1e-5, plate_hi - 1e-5, plate_pose)
@@ -204,7 +205,8 @@ def test_faces_behind_the_camera_and_crossing_the_near_plane():
     np.testing.assert_allclose(depth[clear], expected[clear], rtol=2e-5, atol=0)
     on_plate = np.abs(expected - wall) > 0.1
     assert 20_000 < np.sum(on_plate & clear) < 0.9 * depth.size  # the plate is seen, and clipped
-    assert np.sum(~on_plate & ~np.isnan(front)) > 20_000
+    too_near = clear & ~np.isnan(front) & (front < CAMERA.near)
+    assert too_near.sum() > 20_000 and np.all(depth[too_near] == 0.0)  # no wall seen through it
 
 
 def test_self_occluding_object_matches_float64_ray_cast():

@@ -145,7 +145,7 @@ class CameraSection:
     """[camera]: the static camera (`observe.ViewConfig`): height above the table [m], depth noise
     σ [m]."""
 
-    height: float = 0.65
+    height: float = 0.85
     noise: float = 0.002
 
 

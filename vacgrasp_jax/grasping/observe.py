@@ -1,7 +1,12 @@
 """What the static camera above a clutter sees: a Kinect v2-like depth image of the whole scene.
 
-The camera looks straight down at the table's centre from `ViewConfig.height` (0.65 m, inside the
-Kinect v2's 0.5–4.5 m range, so the 0.8 m table fills most of its 70° × 60° view). Its image is the
+The camera looks straight down at the table's centre from `ViewConfig.height` (0.85 m). The
+Kinect v2 sees nothing nearer than 0.5 m, so the camera's reach (`ViewConfig.reach`, height less
+near range) is 0.35 m above the table: more than the tallest object a scene holds (the tallest
+YCB bench object, the Windex bottle, stands 0.32 m upright at the scenes' largest scale, 1.2). A
+surface nearer than the near range reads 0, as on the sensor, and the view says so (`too_near`).
+The 0.8 m table fills most of the 70° × 60° view; a pixel covers 2.3 mm on the table, 2.1 mm on a
+10 cm top. Its image is the
 exact first-hit depth of every object and the table (`world.camera.render_depth`, the renderer
 of dataset synthesis), with the Gaussian depth noise of `Camera.noise` (2 mm, as in synthesis),
 back-projected to a cloud in the world frame. Pixels whose observed point lies more than
@@ -40,7 +45,7 @@ __all__ = ["KINECT_V2", "SceneView", "ViewConfig", "object_pose", "observe_scene
 KINECT_V2 = Camera(
     width=512, height=424, fx=365.5, fy=365.5, cx=255.5, cy=211.5, near=0.5, far=4.5, noise=0.002
 )
-_TILE = 8  # renderer tile side [pixels]: YCB faces seen from 0.65 m are about a pixel across
+_TILE = 8  # renderer tile side [pixels]: YCB faces seen from 0.85 m are about a pixel across
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,9 +61,14 @@ class ViewConfig:
     """
 
     camera: Camera = KINECT_V2
-    height: float = 0.65
+    height: float = 0.85
     table_size: float = 0.8
     object_threshold: float = 0.008
+
+    @property
+    def reach(self) -> float:
+        """[m] the highest point above the table the camera sees (nearer ones read 0)."""
+        return self.height - self.camera.near
 
     def pose(self) -> np.ndarray:
         """(4, 4) camera-to-world pose (image right = world x, image up = world y)."""
@@ -78,6 +88,7 @@ class SceneView:
       camera: the intrinsics (noise set to 0: the image already has it).
       pose: (4, 4) camera-to-world.
       overflow: the renderer dropped faces (its tile budget ran out); the image may have holes.
+      too_near: part of the scene lies above the camera's reach (`ViewConfig.reach`): it reads 0.
     """
 
     depth: np.ndarray
@@ -87,6 +98,7 @@ class SceneView:
     camera: Camera
     pose: np.ndarray
     overflow: bool
+    too_near: bool = False
 
 
 def object_pose(position, quaternion, scale: float = 1.0) -> np.ndarray:
@@ -165,6 +177,7 @@ def observe_scene(
         camera=camera.replace(noise=0.0),
         pose=pose,
         overflow=bool(overflow),
+        too_near=bool(triangles[valid][..., 2].max() > config.reach),
     )
 
 

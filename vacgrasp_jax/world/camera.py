@@ -7,7 +7,8 @@ Conventions:
     coordinates are pixel centres, as in OpenCV) and looks along p_C ∝ ((u − c_x)/f_x,
     (v − c_y)/f_y, 1).
   * Depth is the CCS z of the first surface hit (not the length of the ray), in metres, as depth
-    sensors report it; 0 means "no return" (nothing within [near, far]), as a RealSense marks holes.
+    sensors report it; 0 means "no return" (the nearest surface is not within [near, far]), as
+    a RealSense marks holes.
   * A window renders only the pixels [row0, row0 + h) × [col0, col0 + w) of the sensor image: its
     size (h, w) is static, its origin (row0, col0) may be traced (e.g. a crop that follows a grasp).
     Window pixels outside the sensor image are 0.
@@ -19,10 +20,10 @@ needed), with static shapes throughout:
      (K the intrinsics), the rows of [V_0 V_1 V_2]^{-T} are three edge functions
      e_k(u, v) = A_k · (u, v, 1), which equal the barycentric coordinates of the ray's hit divided by
      its depth. A pixel is inside iff all e_k ≥ 0, and then 1/z = Σ_k e_k: the hit is exact and
-     perspective-correct, and faces that cross the near plane or pass behind the camera need no
-     clipping (2-D homogeneous rasterisation, Olano & Greer 1997). Each face's pixel bounding box
-     (of its part at or beyond the near plane, cut to the window) is split into tiles of
-     `block_size`² pixels. A_k is taken relative to the box corner: float32 depths then agree with
+     perspective-correct, and faces that cross the clip plane (`_CLIP`, 1 mm in front of the
+     camera) or pass behind the camera need no clipping (2-D homogeneous rasterisation, Olano &
+     Greer 1997). Each face's pixel bounding box (of its part at or beyond the clip plane, cut
+     to the window) is split into tiles of `block_size`² pixels. A_k is taken relative to the box corner: float32 depths then agree with
      a float64 ray cast to ~1e-6 m, where edge functions in whole-image coordinates were off by
      up to centimetres on a 16k-face YCB mesh (cancellation).
   2. A fixed budget of `max_blocks` tiles is handed out to the faces in order (running sum of
@@ -70,6 +71,10 @@ _EDGE_TOL = 1e-5
 # A face is skipped when seen this close to edge-on (|cos| of view ray and normal): it covers no
 # pixel centre, and its edge functions would be ill-conditioned.
 _EDGE_ON = 1e-6
+# Faces are rasterised from this distance in front of the camera [m], not from `near`, so that a
+# surface nearer than `near` still occludes what lies behind it: such a pixel then reads 0 (no
+# return), as a real sensor's does, instead of showing the next surface behind.
+_CLIP = 1e-3
 
 
 def _is_count(value) -> bool:
@@ -91,7 +96,8 @@ class Camera:
       width, height: image size [pixels].
       fx, fy: focal lengths [pixels].
       cx, cy: principal point [pixels], in image coordinates (pixel centres are integers).
-      near, far: clip range of the depth [m]; hits outside it read as 0.
+      near, far: range of the depth [m]: a pixel whose nearest surface lies outside it reads 0
+        (a surface nearer than `near` hides what is behind it, as on a real sensor).
       noise: σ_C [m], standard deviation of the Gaussian depth noise of `observe` (paper IV-H).
         The one pytree leaf: traced under `jax.jit` (every other field is static metadata that
         sets shapes or constants), so cameras that differ only in their noise level share one
@@ -272,9 +278,9 @@ def _face_tables(triangles, valid, pose, camera, origin, size):
         d[0] * rotation[0, j] + d[1] * rotation[1, j] + d[2] * rotation[2, j] for j in range(3)
     )
 
-    # Pixel box of the part at or beyond the near plane (z ≥ near): the vertices there and the
+    # Pixel box of the part at or beyond the clip plane (z ≥ _CLIP): the vertices there and the
     # points where edges cross it.
-    near = camera.near
+    near = min(_CLIP, camera.near)
     z_next = jnp.roll(z, -1, axis=0)
     crossing = (z - near) * (z_next - near) < 0
     s = (near - z) / jnp.where(crossing, z_next - z, 1.0)
@@ -361,7 +367,8 @@ def render_depth(
       origin: (2,) int (row0, col0) of the window's top-left pixel in the sensor image (traced).
       size: (h, w) of the window [pixels] (static); None renders the whole sensor image.
     Returns:
-      depth: (h, w) CCS z of the first hit [m], 0 where nothing lies within [near, far].
+      depth: (h, w) CCS z of the first hit [m], 0 where the nearest surface is not within
+        [near, far].
       overflow: () bool, faces were dropped because the tile budget ran out.
     """
     return _render_depth_jit(
@@ -415,7 +422,7 @@ def _render_depth(triangles, valid, pose, origin, camera, settings, size):
         & (w1 >= tol)
         & (w2 >= tol)
         & (inv_depth >= 1.0 / camera.far)
-        & (inv_depth <= 1.0 / camera.near)
+        & (inv_depth <= 1.0 / min(_CLIP, camera.near))
         & used[:, None]
         & (rows < n_rows[face][:, None])
         & (cols < n_cols[face][:, None])
@@ -425,7 +432,8 @@ def _render_depth(triangles, valid, pose, origin, camera, settings, size):
     nearest = (
         jnp.zeros(h * w, jnp.float32).at[pixel.reshape(-1)].max(inv_depth.reshape(-1), mode="drop")
     )
-    seen = nearest > 0
+    # The nearest surface decides: nearer than `near`, the pixel reads 0 (see `_CLIP`).
+    seen = (nearest > 0) & (nearest <= 1.0 / camera.near)
     depth = jnp.where(seen, 1.0 / jnp.where(seen, nearest, 1.0), 0.0).reshape(h, w)
     return depth, total > settings.max_blocks
 
