@@ -128,7 +128,9 @@ def test_se2_plan_in_the_camera_frame(images, predictor):
     points = np.asarray(plan.points, np.float64)
     assert np.all(box_distance(_world(points, pose)) < 2e-5)
     rows, cols = np.asarray(plan.pixels).T
-    np.testing.assert_allclose(points[:, 2], depth[rows, cols], rtol=1e-6)
+    # The contact is the pixel's point moved onto its neighbours' mean plane: on this noise-free
+    # box top, the pixel's point up to float32 round-off of the mean.
+    np.testing.assert_allclose(points[:, 2], depth[rows, cols], rtol=0, atol=2e-6)
     np.testing.assert_allclose(CAMERA.fx * points[:, 0] / points[:, 2] + CAMERA.cx, cols, atol=1e-3)
     np.testing.assert_allclose(CAMERA.fy * points[:, 1] / points[:, 2] + CAMERA.cy, rows, atol=1e-3)
     # The quality map holds candidates' q̂ on the object and nothing off it.
@@ -275,8 +277,12 @@ def test_cli_plan_se3_on_a_npy(images, run_dir, tmp_path, capsys):
     points = _world(np.array([g["point"] for g in report["grasps"]]), pose)
     approaches = np.array([g["approach"] for g in report["grasps"]]) @ pose[:3, :3].T
     np.testing.assert_allclose(np.linalg.norm(approaches, axis=1), 1.0, atol=1e-5)
-    assert np.all(box_distance(points) < 2e-5)
+    # Contacts lie on the box; within a pixel or two of a crease, the mean plane of the contact's
+    # own face (the noise filter of `_approach`) may cut the crease by a fraction of a millimetre.
+    distance = box_distance(points)
+    assert np.median(distance) < 2e-6 and np.all(distance < 1e-3)
     on_top = inner_top(points)
+    assert np.all(distance[on_top] < 2e-5)
     np.testing.assert_allclose(
         approaches[on_top], np.tile([0, 0, -1.0], (on_top.sum(), 1)), atol=1e-4
     )
@@ -357,3 +363,30 @@ def test_read_depth_image_units(tmp_path):
     np.save(tmp_path / "neg.npy", np.array([[0.4, -0.1]]))
     with pytest.raises(DepthImageError, match="negative"):
         read_depth_image(tmp_path / "neg.npy")
+
+
+def test_candidate_draw_is_independent_of_the_depth_noise():
+    """A control step's two seeds (`loop._attempt_seeds`): candidates drawn on a noisy flat plane
+    carry the noise of any N pixels (mean ~0), and the contacts are nearer the true plane than
+    their pixels. With one seed for both, the draw picked the pixels of largest noise."""
+    from vacgrasp_jax.grasping.loop import _attempt_seeds
+
+    sigma, plane = 0.002, 0.33
+    flat = jnp.full((CAMERA.height, CAMERA.width), plane, jnp.float32)
+    noise_seed, plan_seed = _attempt_seeds(7, 3)
+    assert noise_seed != plan_seed
+
+    def drawn_noise(noise_seed, plan_seed):
+        noisy = np.asarray(add_depth_noise(flat, jax.random.key(noise_seed), sigma))
+        plan = plan_grasps(
+            noisy, INTRINSICS, scorer=lambda p, a, x: jnp.zeros(len(p)), n_candidates=N,
+            seed=plan_seed,
+        )  # fmt: skip
+        rows, cols = np.asarray(plan.pixels).T
+        return noisy[rows, cols] - plane, np.asarray(plan.points)[:, 2] - plane
+
+    pixels, contacts = drawn_noise(noise_seed, plan_seed)
+    assert abs(pixels.mean()) < 4 * sigma / np.sqrt(N)
+    assert np.sqrt(np.mean(contacts**2)) < 0.5 * np.sqrt(np.mean(pixels**2))
+    shared, _ = drawn_noise(noise_seed, noise_seed)
+    assert shared.mean() > 1.5 * sigma  # the bug this guards against

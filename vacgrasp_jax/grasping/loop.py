@@ -110,8 +110,13 @@ class RoundResult:
         return sum(a.success for a in self.attempts)
 
 
-def _attempt_seed(seed: int, attempt: int) -> int:
-    return int(np.random.SeedSequence([int(seed), int(attempt)]).generate_state(1)[0])
+def _attempt_seeds(seed: int, attempt: int) -> tuple[int, int]:
+    """Two independent seeds of an attempt: the camera's depth noise, and the policy's draws.
+
+    One seed for both made the candidates exactly the pixels of largest noise (the Gumbel draw of
+    `planning` and the noise of `camera.add_depth_noise` read the same random numbers)."""
+    noise, plan = np.random.SeedSequence([int(seed), int(attempt)]).generate_state(2)
+    return int(noise), int(plan)
 
 
 def step(policy: Policy, state: RoundState, env: Env) -> tuple[RoundState, Attempt]:
@@ -125,16 +130,16 @@ def step(policy: Policy, state: RoundState, env: Env) -> tuple[RoundState, Attem
         seconds[stage] = round(now - clock, 4)
         clock = now
 
-    seed = _attempt_seed(state.seed, state.attempts)
+    noise_seed, plan_seed = _attempt_seeds(state.seed, state.attempts)
     world = state.world
     if world is None:
         world = JudgeWorld.from_scene(
             state.scene, env.library, config=env.judge, cache_dir=env.cache_dir
         )
         lap("world")
-    view = observe_scene(state.scene, env.library, env.view, seed, state.n_faces)
+    view = observe_scene(state.scene, env.library, env.view, noise_seed, state.n_faces)
     lap("observe")
-    ranked = policy(view, seed, world)
+    ranked = policy(view, plan_seed, world)
     for stage, s in ranked.seconds.items():
         if stage != "total":
             seconds[f"plan.{stage}"] = round(s, 4)

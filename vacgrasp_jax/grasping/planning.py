@@ -13,7 +13,9 @@ the quality predicted, the best pose chosen). Its stages, each one jitted progra
   3. approaches: SE(2) the camera's viewing axis, top-down for a camera that looks straight down;
                  SE(3) minus the mean normal of the cloud points within r_G of the contact point
                  (noise in depth is zero-mean in each difference, so it averages out of the mean);
-                 the GCS frame is `geometry.frame_from_approach` at roll 0;
+                 the GCS frame is `geometry.frame_from_approach` at roll 0; the contact point
+                 is the pixel's point moved onto the mean plane of the cloud within
+                 `CONTACT_RADIUS` (5 mm) of it, so one pixel's depth noise does not place it;
   4. patches:    `observation.patches_from_depth`, the patch builder of dataset synthesis, in windows
                  that hold the pad's band box (`footprint_window(whole_band=True)`, sized at the
                  image's nearest depth), which equals binning the whole cloud;
@@ -70,6 +72,9 @@ EDGE_SLOPE = 6.0
 # Camera-to-world pose of a camera looking straight down at the table (`camera.look_at` from
 # above): image right = world x, image down = world −y, viewing axis = world −z.
 DOWN_LOOKING_POSE = np.diag([1.0, -1.0, -1.0, 1.0]).astype(np.float32)
+# Radius of the neighbourhood whose mean plane places a candidate's contact point [m] (see
+# `_approach`): small against r_v, so curvature moves the plane by ~ρ²/4R (0.2 mm at R = 3 cm).
+CONTACT_RADIUS = 0.005
 # Candidates per chunk of the window stages (memory: chunk × window pixels).
 _CHUNK = 16
 
@@ -261,22 +266,36 @@ def _approach(points, normal, has_normal, index, se3, pose, gripper, window):
     padded_ok = jnp.pad(has_normal, pad)
     radius2 = gripper.pad_radius**2
 
-    def mean_normal(c, row, col):
+    def neighbourhood(c, row, col):
         p = jax.lax.dynamic_slice(padded_points, (row, col, 0), (h, w, 3))
         n = jax.lax.dynamic_slice(padded_normal, (row, col, 0), (h, w, 3))
         ok = jax.lax.dynamic_slice(padded_ok, (row, col), (h, w))
-        near = ok & (jnp.sum((p - c) ** 2, axis=-1) <= radius2)
-        return jnp.sum(jnp.where(near[..., None], n, 0.0), axis=(0, 1))
+        d2 = jnp.sum((p - c) ** 2, axis=-1)
+        near = ok & (d2 <= radius2)
+        close = ok & (d2 <= CONTACT_RADIUS**2)
+        return (
+            jnp.sum(jnp.where(near[..., None], n, 0.0), axis=(0, 1)),
+            jnp.sum(jnp.where(close[..., None], n, 0.0), axis=(0, 1)),
+            jnp.sum(jnp.where(close[..., None], p - c, 0.0), axis=(0, 1)),
+            jnp.sum(close),
+        )
 
     def chunk(grasps):
-        return jax.vmap(mean_normal)(*grasps)
+        return jax.vmap(neighbourhood)(*grasps)
 
-    total = map_chunks(chunk, (centers, rows, cols), _CHUNK)
+    total, local, offset, count = map_chunks(chunk, (centers, rows, cols), _CHUNK)
     surface = -normalize(total)
     found = jnp.sum(surface * surface, axis=-1, keepdims=True) > 0
     approaches = jnp.where(se3 & found, surface, axis)
     frames = jax.vmap(frame_from_approach)(approaches)
-    return centers, approaches, frames
+    # The contact: the pixel's point moved onto the mean plane (mean point, mean normal) of the
+    # cloud within CONTACT_RADIUS, so the noise of the one pixel drawn does not set the contact's
+    # depth (σ_C / √n along the normal, n ≈ 15–20 points at 2 mm per pixel). Within a pixel or
+    # two of a crease the plane leans over it: up to 0.8 mm off a noise-free box's edge.
+    unit = normalize(local)
+    mean = offset / jnp.maximum(count, 1)[:, None]
+    contacts = centers + jnp.sum(mean * unit, axis=-1, keepdims=True) * unit
+    return contacts, approaches, frames
 
 
 @functools.partial(jax.jit, static_argnames=("stride",))
