@@ -49,7 +49,9 @@ def test_a_flat_box_top_succeeds(single):
     assert outcome.target == 0
     np.testing.assert_allclose(outcome.contact, [0.0, 0.0, 0.05], atol=1e-6)
     assert outcome.feasible and outcome.q > 0.95 and outcome.p > 0.95
-    assert outcome.force_limit == pytest.approx(outcome.p * CONFIG.full_force)
+    # The ring seal: Reg.V closed all round, the full vacuum force.
+    assert outcome.sealed_radius == pytest.approx(CONFIG.gripper.vacuum_radius)
+    assert outcome.force_limit == pytest.approx(CONFIG.full_force)
     assert outcome.seal_broke_at is None
     assert outcome.target_rise == pytest.approx(CONFIG.lift_height, abs=0.005)
     assert set(outcome.stage_s) == {"geometry", "seal", "lift"}
@@ -69,18 +71,44 @@ def test_aiming_at_the_table_or_at_nothing_misses(single):
     assert below.reason == "missed"
 
 
-def test_a_pad_straddling_two_touching_boxes_seals_on_neither():
+def test_a_pad_straddling_two_touching_boxes_holds_by_the_ring_on_its_target():
+    """The crack between two touching boxes is open to the air: the pad holds its target only by
+    the contact ring it closes on that box alone, out to the crack. 2 mm from the crack that ring
+    holds 0.4 N, not the 2.5 N box; 15 mm from it (the pad still over the neighbour) 19 N."""
     left = box((0.1, 0.1, 0.05), xy=(-0.05, 0.0))
     right = box((0.1, 0.1, 0.05), xy=(0.05, 0.0))
     pair = world(left, right)
     for x, target, other in ((-0.002, 0, 1), (0.002, 1, 0)):
         outcome = judge_grasp(pair, [x, 0.0, 0.05], DOWN)
-        assert outcome.reason == "no seal" and outcome.target == target
-        assert outcome.p < 0.5 * CONFIG.min_pressure  # half of Reg.V sees no surface
+        assert outcome.reason == "dropped" and outcome.target == target
+        assert outcome.sealed_radius == pytest.approx(0.002, abs=1e-6)
+        assert outcome.force_limit < pair.weight(target) < CONFIG.full_force
         assert outcome.covered == (other,)
-    # The same boxes, grasped well inside one of them, do seal.
+    # The oracle knows the weight: no seal.
+    assert oracle_quality(pair, [[-0.002, 0.0, 0.05]], [DOWN]).reason == ("no seal",)
+    near = judge_grasp(pair, [-0.015, 0.0, 0.05], DOWN)
+    assert near.reason == "success" and near.covered == (1,)
+    assert near.sealed_radius == pytest.approx(0.014, abs=1e-6)  # rings every 2 mm
+    # The same boxes, grasped well inside one of them, seal in full.
     inside = oracle_quality(pair, [[-0.05, 0.0, 0.05]], [DOWN])
     assert inside.reason == ("ok",) and inside.pressure[0] > CONFIG.min_pressure
+
+
+@pytest.mark.parametrize(("edge", "reason"), [(0.03, "success"), (0.002, "dropped")])
+def test_the_seal_of_a_box_centre_and_of_its_edge(single, edge, reason):
+    """On a box's top 3 cm from its edge Reg.V is closed all round; 2 mm from the edge the pad
+    hangs over the air and closes a 2 mm ring only, which cannot hold the box."""
+    outcome = judge_grasp(single, [0.05 - edge, 0.0, 0.05], DOWN)
+    assert outcome.reason == reason and outcome.feasible
+    ring = min(edge, CONFIG.gripper.vacuum_radius)
+    assert outcome.sealed_radius == pytest.approx(ring, abs=1e-6)
+    ratio = ring / CONFIG.gripper.vacuum_radius
+    assert outcome.force_limit == pytest.approx(ratio**2 * CONFIG.full_force)
+    # The paper's pressure alone would give the edge 28 % of the full force.
+    literal = dataclasses.replace(CONFIG, seal_model="pressure")
+    assert literal.seal({"feasible": [True], "pressure": [outcome.p]})[1][0] == pytest.approx(
+        outcome.p * CONFIG.full_force
+    )
 
 
 def test_a_thin_rod_does_not_seal():
@@ -160,7 +188,8 @@ def test_the_oracle_agrees_with_grasp_quality_on_the_posed_mesh():
     direct = grasp_quality(posed, points, approaches, CONFIG.gripper, settings=CONFIG.settings)
     np.testing.assert_allclose(scores.quality, np.asarray(direct.q), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(scores.pressure, np.asarray(direct.pressure), rtol=1e-5, atol=1e-6)
-    seals = np.asarray(direct.feasible) & (np.asarray(direct.pressure) >= CONFIG.min_pressure)
+    force = (np.asarray(direct.sealed_radius) / CONFIG.gripper.vacuum_radius) ** 2
+    seals = np.asarray(direct.feasible) & (force * CONFIG.full_force >= scene.weight(0))
     assert seals.any() and not seals.all()  # the cone is wide enough to leave the friction cone
     np.testing.assert_allclose(scores.q, np.where(seals, direct.q, 0.0), rtol=1e-5, atol=1e-6)
     # A miss scores 0 with no target.

@@ -297,6 +297,8 @@ class GraspResult:
       contact_area: () area of all pad triangles in contact [m²].
       vacuum_area: () A^cov, area of contact triangles in Reg.V [m²] (5).
       n_contact: () number of pad triangles in contact.
+      sealed_radius: () [m] radius of the largest contact ring closed around the pad centre
+        within Reg.V (`pad.sealed_radius`): the vacuum inside it cannot leak; r_v for a full seal.
       wrench: (4,) G W / A^G, the normalised (F_x, F_y, F_z, T_z) at the optimal weights
         (T_z in metres, as in eq. (11)).
       violation: () largest normalised wrench-limit violation at the optimal weights.
@@ -310,6 +312,7 @@ class GraspResult:
     contact_area: jax.Array
     vacuum_area: jax.Array
     n_contact: jax.Array
+    sealed_radius: jax.Array
     wrench: jax.Array
     violation: jax.Array
     overflow: jax.Array

@@ -4,32 +4,46 @@ A grasp is a contact point `point` (3,) and a unit `approach` (3,) pointing into
 the world frame (z up, table top at z = 0). The judge runs five stages and stops at the first that
 fails (`Outcome.reason`):
 
-1. Target ("missed"). The approach line through `point` is cast from `JudgeConfig.approach_from`
-   behind it, against every posed object mesh and the table plane z = 0. The first surface hit is
+1. Target ("missed"). The gripper starts at its pre-grasp pose, the pad `pre_grasp` (5 cm) before
+   the point along the approach, and moves straight in. The approach line through `point` is cast
+   from `JudgeConfig.approach_from` behind it (the back of the gripper's body at the pre-grasp
+   pose), against every posed object mesh and the table plane z = 0. The first surface hit is
    the target and the hit is the contact `c` (the gripper slides along the approach until the pad
-   centre touches); the table or nothing first is a miss.
+   centre touches); the table or nothing first is a miss. The planners' collision filter
+   (`grasping.collision`) checks the same path against the observed cloud.
 2. Body collision ("collision"). The gripper is the pad (radius r_G) on its cushion, which yields
    by up to H = `Gripper.band_height` along the approach (the band of `projection`), and behind it a
    rigid cylindrical body of radius `body_radius`, coaxial with the approach, from H behind the
-   pad's plane back to `body_length` further. Coming in from far away, the swept volume is every
-   point within `body_radius` of the approach line more than H before the pad's plane. It is
+   pad's plane back to `body_length` further. Coming in from the pre-grasp pose, the swept volume
+   is every point within `body_radius` of the approach line more than H before the pad's plane,
+   back to `approach_from` (what lies farther back, the arm's business, is not judged). It is
    sampled by a bundle of rays parallel to the approach (rings every `ray_spacing` out to
    `body_radius`): a first hit of any object (the target too: a mug's rim stops the gripper before
    the pad reaches its bottom) or of the table at s < −H, with s the signed distance past the pad's
    plane, is a collision. Neighbours inside the cushion's band (−H ≤ s, within r_G) are allowed:
    the cushion yields to them (they are listed in `Outcome.covered`).
 3. Seal ("no seal"). `grasp_quality` of the pad at `c` on the target mesh alone, posed into the
-   world. On the target alone, any part of the pad over a neighbour sees no surface, so a pad
-   straddling two boxes loses that part of Reg.V and its pressure p. A seal needs `feasible` (some
-   weights meet the wrench limits (22)–(28)) and p ≥ `min_pressure` (p = (A_cov / π r_v²)², (17):
-   0.8 is ≥ 89 % of Reg.V covered). A neighbour (or the table) whose surface lies in front of the
-   target's (by more than `occlusion_tolerance`) on a ray within r_v, inside the band, sits between
-   the vacuum region and the target: no seal either.
+   world. On the target alone, any part of the pad over a neighbour sees no surface. A seal needs
+   `feasible` (some weights meet the wrench limits (22)–(28)) and, by `seal_model`:
+     "ring" (default): what leaks and what holds. The vacuum holds inside the largest contact ring
+       the pad closes around its centre within Reg.V (`GraspResult.sealed_radius` ρ: every spoke
+       in contact out to ρ); beyond it the pad is open to the air. No ring (ρ = 0) is no seal.
+       The vacuum force is that of the enclosed share of Reg.V, F_max = (ρ / r_v)² ΔP A^G (the
+       full force at ρ = r_v), and the lift (stage 4) decides whether it holds the target's weight,
+       inertia and load. So a box's centre seals (ρ = r_v, 39 N), a pad 2 mm from its edge
+       closes a 2 mm ring (0.4 N: it drops at once), and a pad across two touching boxes holds
+       the target only by the ring it closes on the target alone (the crack between them is open
+       to the air): ρ is the centre's distance to the crack.
+     "pressure": the earlier cut, p ≥ `min_pressure` (p = (A_cov / π r_v²)², (17); 0.8 is ≥ 89 %
+       of Reg.V covered), with F_max = p ΔP A^G.
+   A neighbour (or the table) whose surface lies in front of the target's (by more than
+   `occlusion_tolerance`) on a ray inside the seal (within ρ; within r_v for "pressure"), inside
+   the band, sits between the vacuum region and the target: no seal either.
 4. Lift ("dropped", "lifted others"). The scene's bodies in MuJoCo (`physics` collision shapes and
    inertia, gravity on); the target is held by a force-limited spring–damper between its contact
    point (fixed in the target) and the pad centre, which moves `lift_height` at `lift_speed` along
    −approach ("approach": back out through the volume stage 2 checked) or straight up ("up"), then
-   holds still for `hold_time`. The spring's force saturates at F_max = p · ΔP · A^G (ΔP =
+   holds still for `hold_time`. The spring's force saturates at F_max (stage 3; ΔP =
    `vacuum_pressure`, A^G = π r_G²) when stretched by `saturation_stretch`; a rotational
    spring–damper holds the target's orientation, its torque saturating at T_max = F_max ·
    `torque_arm` at `saturation_angle`. Forces act on the target only (`xfrc_applied`); the gripper
@@ -77,6 +91,7 @@ __all__ = [
 
 REASONS = ("success", "missed", "collision", "no seal", "dropped", "lifted others")
 LIFT_DIRECTIONS = ("approach", "up")
+SEAL_MODELS = ("ring", "pressure")
 GRAVITY = 9.81
 
 
@@ -89,13 +104,15 @@ class JudgeConfig:
       settings: numerical settings of `grasp_quality` (batches padded to `batch_size`).
       physics: table, contact model, density and timestep of the lift (see `physics`).
       body_radius: [m] radius of the gripper's rigid cylindrical body behind the cushion.
-      body_length: [m] its length (longer than any pile; reported, the sweep covers the whole
-        approach from `approach_from`).
-      approach_from: [m] how far behind the point the gripper (and every ray) starts.
+      body_length: [m] its length (the wrist and camera mount behind the cushion).
+      pre_grasp: [m] the pad's distance from the contact point at the pre-grasp pose, from which
+        the gripper moves straight in along the approach (the collision filter's too).
       ray_spacing: [m] spacing of the sweep's ray rings and of the rays along each ring.
       occlusion_tolerance: [m] a neighbour closer than this in front of the target's surface does
         not count as covering Reg.V (resting contacts sink ~1 mm into each other).
-      min_pressure: the seal needs p ≥ this (and `feasible`).
+      seal_model: "ring" (the enclosed contact ring: default) or "pressure" (p ≥ `min_pressure`);
+        see the module doc.
+      min_pressure: with seal_model "pressure", the seal needs p ≥ this (and `feasible`).
       vacuum_pressure: ΔP [Pa] between atmosphere and the sealed pad at p = 1.
       torque_arm: [m] T_max = F_max · torque_arm (r_G / 2 by default: peeling a seal about its
         rim).
@@ -121,9 +138,10 @@ class JudgeConfig:
     physics: PhysicsConfig = PhysicsConfig()
     body_radius: float = 0.030
     body_length: float = 0.30
-    approach_from: float = 1.0
+    pre_grasp: float = 0.05
     ray_spacing: float = 0.0025
     occlusion_tolerance: float = 0.001
+    seal_model: str = "ring"
     min_pressure: float = 0.8
     vacuum_pressure: float = 20e3
     torque_arm: float = 0.0125
@@ -147,15 +165,19 @@ class JudgeConfig:
                 f"got {self.lift_direction!r}"
             )
         positive = (
-            "body_radius", "body_length", "approach_from", "ray_spacing", "vacuum_pressure",
+            "body_radius", "body_length", "ray_spacing", "vacuum_pressure",
             "torque_arm", "saturation_stretch", "saturation_angle", "damping_ratio",
             "break_distance", "break_angle", "lift_speed", "min_timestep",
         )  # fmt: skip
         for name in positive:
             if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
                 raise ValueError(f"JudgeConfig: {name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("occlusion_tolerance", "min_pressure", "lift_height", "hold_time",
-                     "others_tolerance"):  # fmt: skip
+        if self.seal_model not in SEAL_MODELS:
+            raise ValueError(
+                f"JudgeConfig: seal_model must be one of {SEAL_MODELS}, got {self.seal_model!r}"
+            )
+        for name in ("pre_grasp", "occlusion_tolerance", "min_pressure", "lift_height",
+                     "hold_time", "others_tolerance"):  # fmt: skip
             if not getattr(self, name) >= 0:
                 raise ValueError(f"JudgeConfig: {name} must be >= 0, got {getattr(self, name)!r}")
         if self.body_radius < self.gripper.pad_radius:
@@ -170,6 +192,29 @@ class JudgeConfig:
         """ΔP · A^G [N], the vacuum force of a full seal (p = 1)."""
         return self.vacuum_pressure * self.gripper.pad_area
 
+    @property
+    def approach_from(self) -> float:
+        """[m] how far behind the contact the swept volume starts: the back of the gripper's body
+        at the pre-grasp pose (`pre_grasp` + H + `body_length`)."""
+        return self.pre_grasp + self.gripper.band_height + self.body_length
+
+    def seal(self, quality: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """(seals, F_max [N]) of `grasp_quality` results (fields as arrays), by `seal_model`."""
+        feasible = np.asarray(quality["feasible"], bool)
+        if self.seal_model == "pressure":
+            p = np.asarray(quality["pressure"], np.float64)
+            return feasible & (p >= self.min_pressure), p * self.full_force
+        ring = np.asarray(quality["sealed_radius"], np.float64) / self.gripper.vacuum_radius
+        return feasible & (ring > 0), ring**2 * self.full_force
+
+    def seal_radius(self, quality: Mapping[str, np.ndarray]) -> np.ndarray:
+        """[m] the radius within which a neighbour in front of the target breaks the seal: the
+        sealed ring, or Reg.V's r_v for seal_model "pressure"."""
+        ring = np.asarray(quality["sealed_radius"], np.float64)
+        if self.seal_model == "pressure":
+            return np.full_like(ring, self.gripper.vacuum_radius + 1e-9)
+        return ring
+
 
 @dataclasses.dataclass(frozen=True)
 class Outcome:
@@ -182,12 +227,14 @@ class Outcome:
       contact: (3,) the contact point c on the target [m], None when missed.
       q: grasp quality of the pad on the target alone (0 before stage 3).
       p: its normalised pressure (17) (0 before stage 3).
+      sealed_radius: [m] the contact ring it closes around the pad centre (0 before stage 3).
       feasible: its wrench limits could be met.
-      force_limit: F_max = p ΔP A^G [N] (0 before stage 3).
+      force_limit: F_max [N] of the seal model (0 before stage 3).
       torque_limit: T_max [N m].
       covered: indices of other objects under the pad's disc within the band.
       collided: what the gripper's swept body hit: object indices, "table".
-      occluded_by: other objects (or "table") in front of the target within Reg.V.
+      occluded_by: other objects (or "table") in front of the target within the seal (the
+        sealed ring, or Reg.V for seal_model "pressure").
       others_lifted: indices of other objects that rose more than the tolerance.
       target_rise: [m] the target's centre-of-mass rise at the end of the lift.
       seal_broke_at: [s] simulated time the seal broke, None if it held (or no lift).
@@ -202,6 +249,7 @@ class Outcome:
     contact: tuple[float, float, float] | None = None
     q: float = 0.0
     p: float = 0.0
+    sealed_radius: float = 0.0
     feasible: bool = False
     force_limit: float = 0.0
     torque_limit: float = 0.0
@@ -229,7 +277,8 @@ class OracleScores:
 
     Attributes:
       target: (N,) int target index, −1 where missed.
-      q: (N,) grasp quality on the true target mesh; 0 where missed, collision or no seal.
+      q: (N,) grasp quality on the true target mesh; 0 where missed, collision or no seal (or
+        a seal weaker than the target's weight).
       quality: (N,) the raw q of the pad on the target (0 where missed or collision).
       pressure: (N,) its p.
       reason: (N,) "ok", "missed", "collision" or "no seal".
@@ -295,7 +344,11 @@ class _Geometry:
     contact: np.ndarray | None
     collided: tuple
     covered: tuple
-    occluded_by: tuple
+    occluders: tuple  # ((object index or "table", nearest radius [m] it lies in front), …)
+
+    def occluded_within(self, radius: float) -> tuple:
+        """What lies in front of the target on a ray nearer the axis than `radius`."""
+        return tuple(k for k, rho in self.occluders if rho < radius)
 
 
 class JudgeWorld:
@@ -411,10 +464,12 @@ class JudgeWorld:
         covered = tuple(k for k in others if np.any(in_pad & (np.abs(s[k]) <= h)))
         in_vacuum = rho <= g.vacuum_radius + 1e-9
         front = s[target] - config.occlusion_tolerance
-        occluded = [k for k in others if np.any(in_vacuum & (s[k] <= h) & (s[k] < front))]
-        if np.any(in_vacuum & (s_table <= h) & (s_table < front)):
-            occluded.append("table")
-        return _Geometry(target, contact, tuple(collided), covered, tuple(occluded))
+        occluders = []
+        for k, hit in [(k, s[k]) for k in others] + [("table", s_table)]:
+            rays = in_vacuum & (hit <= h) & (hit < front)
+            if np.any(rays):
+                occluders.append((k, float(rho[rays].min())))
+        return _Geometry(target, contact, tuple(collided), covered, tuple(occluders))
 
     # -- stage 3 ---------------------------------------------------------------------------------
 
@@ -437,8 +492,10 @@ class JudgeWorld:
         )
         return {f.name: np.asarray(getattr(result, f.name))[:n] for f in dataclasses.fields(result)}
 
-    def _seals(self, quality: dict) -> np.ndarray:
-        return quality["feasible"] & (quality["pressure"] >= self.config.min_pressure)
+    def weight(self, index: int) -> float:
+        """[N] object `index`'s weight (its collision shape's volume at the physics' density)."""
+        body = self.bodies[index]
+        return self.config.physics.density * body.shape.volume * body.scale**3 * GRAVITY
 
     # -- stage 4 ---------------------------------------------------------------------------------
 
@@ -477,23 +534,25 @@ class JudgeWorld:
             contact=tuple(float(x) for x in geometry.contact),
             covered=geometry.covered,
             collided=geometry.collided,
-            occluded_by=geometry.occluded_by,
         )
         if geometry.collided:
             return Outcome(False, "collision", stage_s=stages, **base)
         clock = time.perf_counter()
         quality = self.qualities(geometry.target, geometry.contact[None], approach[None])
         stages["seal"] = round(time.perf_counter() - clock, 6)
-        p = float(quality["pressure"][0])
-        force_limit = p * config.full_force
+        seals, force_limits = config.seal(quality)
+        force_limit = float(force_limits[0])
+        occluded = geometry.occluded_within(config.seal_radius(quality)[0])
         base.update(
+            occluded_by=occluded,
             q=float(quality["q"][0]),
-            p=p,
+            p=float(quality["pressure"][0]),
+            sealed_radius=float(quality["sealed_radius"][0]),
             feasible=bool(quality["feasible"][0]),
             force_limit=force_limit,
             torque_limit=force_limit * config.torque_arm,
         )
-        if not self._seals(quality)[0] or geometry.occluded_by:
+        if not seals[0] or occluded:
             return Outcome(False, "no seal", stage_s=stages, **base)
         clock = time.perf_counter()
         lifted = self.lift(geometry.target, geometry.contact, approach, force_limit)
@@ -534,7 +593,7 @@ class JudgeWorld:
         reason = ["missed"] * n
         contacts = np.zeros((n, 3))
         directions = np.zeros((n, 3))
-        occluded = np.zeros(n, bool)
+        geometries: list[_Geometry | None] = [None] * n
         for i in range(n):
             point, approach = _check_grasp(points[i], approaches[i])
             geometry = self._geometry(point, approach)
@@ -543,13 +602,17 @@ class JudgeWorld:
             target[i] = geometry.target
             contacts[i], directions[i] = geometry.contact, approach
             reason[i] = "collision" if geometry.collided else "ok"
-            occluded[i] = bool(geometry.occluded_by)
+            geometries[i] = geometry
         for k in np.unique(target[target >= 0]):
             rows = np.flatnonzero((target == k) & np.array([r == "ok" for r in reason]))
             if not len(rows):
                 continue
             result = self.qualities(int(k), contacts[rows], directions[rows])
-            seals = self._seals(result) & ~occluded[rows]
+            seals, force_limits = self.config.seal(result)
+            radii = self.config.seal_radius(result)
+            occluded = [bool(geometries[i].occluded_within(r)) for i, r in zip(rows, radii)]
+            # The oracle knows the target's weight: a seal too weak to hold it is none.
+            seals &= ~np.array(occluded) & (force_limits >= self.weight(int(k)))
             quality[rows] = result["q"]
             pressure[rows] = result["pressure"]
             q[rows] = np.where(seals, result["q"], 0.0)
@@ -714,7 +777,8 @@ def oracle_quality(world: JudgeWorld, points, approaches) -> OracleScores:
     """The simulator's score of N candidate grasps on the true meshes, to rank them by.
 
     Per candidate: its target (stage 1) and q of the pad on the target mesh alone, 0 where missed,
-    where the gripper's body collides (stage 2) or where the pad does not seal (stage 3). No lift.
+    where the gripper's body collides (stage 2), where the pad does not seal (stage 3) or where
+    its seal's force F_max is below the target's weight. No lift.
     Qualities are batched through `grasp_quality` per target object.
 
     Args:

@@ -182,6 +182,25 @@ def triangle_corners(values: jax.Array, gripper: Gripper | GripperDesign):
     )
 
 
+def sealed_radius(vertex_contact: jax.Array, gripper: Gripper | GripperDesign) -> jax.Array:
+    """() [m] the radius of the largest contact ring closed around the pad centre in Reg.V.
+
+    On every spoke, the arc length out to which each of its vertices (and the centre) is in
+    contact; the least of these over the spokes, capped at r_v. A ring of that radius lies on the
+    surface all the way round, so the vacuum inside it has no path to the air (the judge's seal,
+    `grasping.judge`); 0 when some spoke's first vertex, or the centre, is off the surface.
+
+    Args:
+      vertex_contact: (n_vertices,) bool, `PadContact.vertex_contact`.
+      gripper: the pad (its layout).
+    """
+    layout = pad_layout(gripper)
+    grid = vertex_contact[1:].reshape(layout.n_spokes, layout.n_rings)
+    reached = (jnp.cumprod(grid, axis=1) > 0) & vertex_contact[0]
+    extent = jnp.max(jnp.where(reached, ring_arcs(gripper), 0.0), axis=1)
+    return jnp.minimum(jnp.min(extent), gripper.vacuum_radius)
+
+
 def rest_vertices(spoke_angles: np.ndarray, ring_arcs: np.ndarray) -> np.ndarray:
     """(n_vertices, 3) the flat pad at rest in GCS [m]: the disk z = 0."""
     r = np.tile(ring_arcs, len(spoke_angles))

@@ -10,6 +10,7 @@ import numpy as np
 from flax import struct
 
 from vacgrasp_jax.geometry import map_chunks
+from vacgrasp_jax.sim.pad import sealed_radius
 from vacgrasp_jax.sim.projection import project_pad, project_pads
 from vacgrasp_jax.sim.qp import QPSolution, elastic_value, quality_from_value, solve_weights
 from vacgrasp_jax.sim.wrench import GraspMatrix, grasp_matrix
@@ -46,6 +47,7 @@ def _from_pad(pad, gripper, settings) -> GraspDetails:
         contact_area=gm.contact_area,
         vacuum_area=gm.vacuum_area,
         n_contact=jnp.sum(gm.contact),
+        sealed_radius=sealed_radius(pad.vertex_contact, gripper),
         wrench=solution.wrench,
         violation=solution.violation,
         overflow=pad.overflow,

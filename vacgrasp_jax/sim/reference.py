@@ -21,6 +21,7 @@ import jax
 import numpy as np
 from scipy import sparse
 
+from vacgrasp_jax.sim.pad import sealed_radius
 from vacgrasp_jax.sim.projection import project_pads
 from vacgrasp_jax.sim.qp import IDEAL_WRENCH, violation_weights, wrench_limits
 from vacgrasp_jax.sim.quality import _as_batch, map_chunks, with_fallback
@@ -32,7 +33,9 @@ from vacgrasp_jax.types import GraspResult, Gripper, Mesh, Settings
 def _stages(mesh, centers, approaches, rolls, gripper, settings, fallback):
     def chunk(grasps):
         pads = project_pads(mesh, *grasps, gripper, settings, fallback)
-        return jax.vmap(lambda pad: grasp_matrix(pad, gripper))(pads), pads.overflow
+        matrices = jax.vmap(lambda pad: grasp_matrix(pad, gripper))(pads)
+        sealed = jax.vmap(lambda c: sealed_radius(c, gripper))(pads.vertex_contact)
+        return matrices, sealed, pads.overflow
 
     return map_chunks(chunk, (centers, approaches, rolls), settings.batch_size)
 
@@ -122,8 +125,8 @@ def grasp_quality_reference(
     def kernel(mesh, centers, approaches, rolls, settings, fallback):
         return _stages(mesh, centers, approaches, rolls, gripper, settings, fallback)
 
-    stages = with_fallback(kernel, mesh, (center, approach, roll), settings, lambda r: r[1])
-    gm, overflow = jax.device_get(stages)
+    stages = with_fallback(kernel, mesh, (center, approach, roll), settings, lambda r: r[2])
+    gm, sealed, overflow = jax.device_get(stages)
     rows = []
     for i in range(center.shape[0]):
         sol = solve_weights_reference(gm.matrix[i], gm.contact[i], gm.pressure[i], gripper)
@@ -142,6 +145,7 @@ def grasp_quality_reference(
         contact_area=np.asarray(gm.contact_area),
         vacuum_area=np.asarray(gm.vacuum_area),
         n_contact=np.sum(gm.contact, axis=1),
+        sealed_radius=np.asarray(sealed),
         wrench=np.stack([r["wrench"] for r in rows]).astype(np.float32),
         violation=np.array([r["violation"] for r in rows], np.float32),
         overflow=np.asarray(overflow),
