@@ -9,6 +9,7 @@ import shutil
 
 import numpy as np
 import pytest
+import trimesh
 
 from vacgrasp_jax.cli import main
 from vacgrasp_jax.data.config import ConfigError
@@ -25,9 +26,14 @@ from vacgrasp_jax.grasping.benchmark import (
     wilson_interval,
 )
 from vacgrasp_jax.grasping.loop import Env, RoundConfig, run_round
-from vacgrasp_jax.grasping.observe import SceneView, ViewConfig
-from vacgrasp_jax.grasping.policies import RankedGrasps, center_policy, suctionnet_array
-from vacgrasp_jax.grasping.scenes import load_scene, scene_library
+from vacgrasp_jax.grasping.observe import SceneView, ViewConfig, observe_scene
+from vacgrasp_jax.grasping.policies import (
+    CENTER_CELL,
+    RankedGrasps,
+    center_policy,
+    suctionnet_array,
+)
+from vacgrasp_jax.grasping.scenes import Scene, SceneObject, load_scene, scene_library
 
 # Two cheap rounds: the center policy on two Basic levels, three objects each, hull shapes.
 CONFIG = BenchmarkConfig(
@@ -68,12 +74,15 @@ def test_suctionnet_rows_are_in_the_camera_frame():
 
 def test_center_policy_aims_at_the_centre_of_the_largest_clutter():
     h, w = 40, 60
+    spacing = 0.002  # the static camera's pixel on a 10 cm top
     mask = np.zeros((h, w), bool)
     mask[5:10, 5:10] = True  # a small object
     mask[20:35, 30:50] = True  # the clutter: an L of two touching objects
     mask[20:25, 50:58] = True
     rows, cols = np.mgrid[:h, :w]
-    points = np.stack([cols * 0.01, -rows * 0.01, np.where(mask, 0.05, 0.0)], -1).astype(np.float32)
+    points = np.stack([cols * spacing, -rows * spacing, np.where(mask, 0.05, 0.0)], -1).astype(
+        np.float32
+    )
     view = SceneView(
         depth=np.ones((h, w), np.float32),
         points=points,
@@ -83,16 +92,30 @@ def test_center_policy_aims_at_the_centre_of_the_largest_clutter():
         pose=ViewConfig().pose(),
         overflow=False,
     )
-    ranked = center_policy()(view, 0)
-    r, c = -round(ranked.points[0, 1] / 0.01), round(ranked.points[0, 0] / 0.01)
+    ranked = center_policy(collision=None)(view, 0)
     big = np.argwhere(mask[:, 25:]) + [0, 25]
-    centroid = big.mean(axis=0)
-    assert mask[r, c] and r >= 20
-    d2 = ((big - centroid) ** 2).sum(axis=1)
-    assert (r - centroid[0]) ** 2 + (c - centroid[1]) ** 2 == pytest.approx(d2.min(), abs=1e-6)
+    centroid = np.array([big[:, 1].mean() * spacing, -big[:, 0].mean() * spacing])
+    # On the table, within one height-map cell of the clutter's centroid, on the clutter's top.
+    assert np.linalg.norm(ranked.points[0, :2] - centroid) <= CENTER_CELL
+    assert ranked.points[0, 2] == pytest.approx(0.05)
     np.testing.assert_allclose(ranked.approaches[0], [0, 0, -1], atol=1e-6)
     empty = dataclasses.replace(view, mask=np.zeros((h, w), bool))
     assert center_policy()(empty, 0).empty
+
+
+def test_center_policy_takes_the_centre_on_the_table_not_in_the_image():
+    """A 6 × 6 × 20 cm column off the camera's axis: the image shows its top and one long side, so
+    the centroid of its pixels lies 3 cm off the top; on the height map it is the top's centre."""
+    column = trimesh.creation.box((0.06, 0.06, 0.2))
+    obj = SceneObject("column", "", 1.0, 1.0, (0.25, 0.2, 0.1), (1.0, 0.0, 0.0, 0.0))
+    scene = Scene(level=1, seed=0, source="test", objects=(obj,))
+    view = observe_scene(scene, {"column": column}, seed=1)
+    rows, cols = np.nonzero(view.mask)
+    pixel = view.points[int(np.round(rows.mean())), int(np.round(cols.mean()))]
+    assert np.linalg.norm(pixel[:2] - [0.25, 0.2]) > 0.01  # the image's centroid is off the top
+    ranked = center_policy()(view, 0)
+    np.testing.assert_allclose(ranked.points[0, :2], [0.25, 0.2], atol=CENTER_CELL)
+    assert ranked.points[0, 2] == pytest.approx(0.2, abs=0.01)
 
 
 def test_summary_rows_count_and_compare_with_the_paper():
@@ -216,3 +239,17 @@ def test_cli_benchmark_errors_are_one_line(tmp_path, capsys):
     assert main(["benchmark", "--config", str(folder), "--out", str(tmp_path / "o2")]) != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not a folder" in err[0]
+
+
+def test_dexnet_ties_go_to_the_tighter_seal():
+    from types import SimpleNamespace
+
+    from vacgrasp_jax.grasping.dexnet import DexNet3Config
+    from vacgrasp_jax.grasping.policies import dexnet_score
+
+    result = SimpleNamespace(
+        quality=np.array([1.0, 1.0, 0.875, 0.0]), max_stretch=np.array([0.05, 0.01, 0.0, np.inf])
+    )
+    score = dexnet_score(result, DexNet3Config())
+    assert list(np.argsort(-score)) == [1, 0, 2, 3]  # ties by stretch, qualities kept in order
+    assert score[3] == 0.0 and np.all(score[:3] - result.quality[:3] <= 0.01 + 1e-12)

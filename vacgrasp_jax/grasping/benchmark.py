@@ -39,6 +39,7 @@ import numpy as np
 
 from vacgrasp_jax.data.config import ConfigError, config_to_dict, load_config
 from vacgrasp_jax.data.dataset import atomic_write_bytes, write_json
+from vacgrasp_jax.grasping.collision import CollisionConfig
 from vacgrasp_jax.grasping.judge import JudgeConfig
 from vacgrasp_jax.grasping.loop import Env, RoundConfig, RoundResult, run_round
 from vacgrasp_jax.grasping.observe import ViewConfig
@@ -124,12 +125,17 @@ class MethodsSection:
       names: methods (`policies.METHODS`).
       gacnn, cnn: the networks: a bundled model name ("gacnn", "cnn") or a run/checkpoint folder.
       n_candidates: candidates per view (the paper's loop: up to 5,000).
+      collision_filter: every method ranks only candidates its gripper reaches without collision
+        with the observed cloud and the table (`grasping.collision`).
+      max_tilt_deg: [deg] the filter's largest approach angle from straight down.
     """
 
     names: tuple[str, ...] = METHODS
     gacnn: str = "gacnn"
     cnn: str = "cnn"
     n_candidates: int = 512
+    collision_filter: bool = True
+    max_tilt_deg: float = 45.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,6 +156,21 @@ class CameraSection:
 
 
 @dataclasses.dataclass(frozen=True)
+class JudgeSection:
+    """[judge]: the judge's seal and path (`judge.JudgeConfig`, the same for every method).
+
+    Attributes:
+      seal_model: "ring" (the enclosed contact ring) or "pressure" (p ≥ min_pressure).
+      min_pressure: the "pressure" model's cut.
+      pre_grasp: [m] the pad's distance from the contact at the pre-grasp pose.
+    """
+
+    seal_model: Literal["ring", "pressure"] = "ring"
+    min_pressure: float = 0.8
+    pre_grasp: float = 0.05
+
+
+@dataclasses.dataclass(frozen=True)
 class BenchmarkConfig:
     seed: int = 0
     objects: ObjectsSection = ObjectsSection()
@@ -157,6 +178,7 @@ class BenchmarkConfig:
     methods: MethodsSection = MethodsSection()
     rounds: RoundsSection = RoundsSection()
     camera: CameraSection = CameraSection()
+    judge: JudgeSection = JudgeSection()
 
     def __post_init__(self):
         bad = [m for m in self.methods.names if m not in METHODS]
@@ -181,6 +203,18 @@ class BenchmarkConfig:
         return SceneConfig(
             n_objects=s.n_objects, n_clutters=s.n_clutters, scale=tuple(s.scale), pieces=s.pieces
         )
+
+    def judge_config(self) -> JudgeConfig:
+        j = self.judge
+        return JudgeConfig(
+            seal_model=j.seal_model, min_pressure=j.min_pressure, pre_grasp=j.pre_grasp
+        )
+
+    def collision_config(self) -> CollisionConfig | None:
+        if not self.methods.collision_filter:
+            return None
+        tilt = math.radians(self.methods.max_tilt_deg)
+        return CollisionConfig(judge=self.judge_config(), max_tilt=tilt)
 
     def view_config(self) -> ViewConfig:
         base = ViewConfig()
@@ -287,8 +321,13 @@ def _round_path(out: Path, method: str, level: int, k: int) -> Path:
 
 
 def _run_one(config: BenchmarkConfig, library, scene: Scene, method: str, level: int, k: int):
-    policy = make_policy(method, models=_models(config), n_candidates=config.methods.n_candidates)
-    env = Env(library=library, view=config.view_config(), judge=JudgeConfig())
+    policy = make_policy(
+        method,
+        models=_models(config),
+        n_candidates=config.methods.n_candidates,
+        collision=config.collision_config(),
+    )
+    env = Env(library=library, view=config.view_config(), judge=config.judge_config())
     rounds = RoundConfig(
         max_consecutive_failures=config.rounds.max_consecutive_failures,
         max_attempts=config.rounds.max_attempts,

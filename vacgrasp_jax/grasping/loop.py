@@ -87,6 +87,7 @@ class Attempt:
     n_candidates: int
     outcome: dict
     seconds: dict
+    n_rejected: dict = dataclasses.field(default_factory=dict)  # by the collision filter
 
     @property
     def success(self) -> bool:
@@ -160,6 +161,7 @@ def step(policy: Policy, state: RoundState, env: Env) -> tuple[RoundState, Attem
         approach=None if approach is None else tuple(float(x) for x in approach),
         score=None if score is None else float(score),
         n_candidates=ranked.n_candidates,
+        n_rejected=dict(ranked.n_rejected),
         outcome=outcome,
         seconds=seconds,
     )
