@@ -135,6 +135,12 @@ def test_summary_rows_count_and_compare_with_the_paper():
     overall = rows["center", "all"]
     assert (overall["attempts"], overall["removed"], overall["objects"]) == (4, 2, 6)
     assert rows["gacnn-se3", 1]["attempts"] == 0 and rows["gacnn-se3", 1]["success_rate"] is None
+    # An attempt at an object beyond the gripper is counted apart.
+    beyond = {"n_candidates": 1, "outcome": {"success": False, "target_holdable": False}}
+    records[0]["attempts"] = [*attempts, beyond]
+    one = {(r["method"], r["level"]): r for r in summarize(config, records)}["center", 1]
+    assert (one["attempts"], one["beyond_gripper"], one["success_rate"]) == (4, 1, 50.0)
+    assert one["success_rate_holdable"] == 66.7
 
 
 def test_bad_configs_are_refused_in_one_line():

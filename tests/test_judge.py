@@ -217,3 +217,14 @@ def test_a_neighbour_over_the_vacuum_region_breaks_the_seal(edge, reason):
     assert outcome.covered == (1,) and outcome.collided == ()
     assert outcome.p > CONFIG.min_pressure  # on the box alone
     assert outcome.occluded_by == ((1,) if reason == "no seal" else ())
+
+
+def test_what_no_grasp_of_the_pad_holds_is_beyond_the_gripper():
+    """A 17 mm die: the pad closes an ~8 mm ring on a face, 4 N for a 2.5 g die, so the ring seal
+    holds it; under the fixed cut p >= 0.8 no grasp reaches 89 % of Reg.V (40 mm across) on it,
+    so it is beyond the gripper there. A 10 cm box is held either way."""
+    die, box_top = box((0.017, 0.017, 0.017)), box((0.1, 0.1, 0.05))
+    literal = dataclasses.replace(CONFIG, seal_model="pressure")
+    assert world(die).holdable(0) and world(box_top).holdable(0)
+    assert not world(die, config=literal).holdable(0)
+    assert world(box_top, config=literal).holdable(0)

@@ -452,6 +452,10 @@ def summarize(config: BenchmarkConfig, records: list[dict]) -> list[dict]:
             group = [r for r in mine if level == "all" or r["level"] == level]
             attempts = sum(len(r["attempts"]) for r in group)
             successes = sum(r["successes"] for r in group)
+            # Attempts at an object no grasp of the pad holds (`JudgeWorld.holdable`).
+            beyond = sum(
+                a["outcome"].get("target_holdable") is False for r in group for a in r["attempts"]
+            )
             objects = sum(r["objects"] for r in group)
             removed = sum(len(r["removed"]) for r in group)
             low, high = wilson_interval(successes, attempts)
@@ -465,6 +469,10 @@ def summarize(config: BenchmarkConfig, records: list[dict]) -> list[dict]:
                     "attempts": attempts,
                     "successes": successes,
                     "success_rate": round(100 * successes / attempts, 1) if attempts else None,
+                    "beyond_gripper": beyond,
+                    "success_rate_holdable": round(100 * successes / (attempts - beyond), 1)
+                    if attempts > beyond
+                    else None,
                     "ci_low": round(100 * low, 1),
                     "ci_high": round(100 * high, 1),
                     "objects": objects,
@@ -508,6 +516,19 @@ def _table_md(config: BenchmarkConfig, rows: list[dict]) -> str:
                 cell += f" / {row['paper_success_rate']}"
             cells.append(cell)
         lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    beyond = [r for r in rows if r["level"] == "all" and r["beyond_gripper"]]
+    if beyond:
+        lines += [
+            "",
+            "Attempts at objects beyond the gripper (no grasp of the pad holds them, "
+            "`JudgeWorld.holdable`), and the success rate without them:",
+            "",
+        ]
+        lines += [
+            f"- {r['method']}: {r['beyond_gripper']} of {r['attempts']} attempts; "
+            f"{r['success_rate_holdable']} %"
+            for r in beyond
+        ]
     return "\n".join(lines) + "\n"
 
 

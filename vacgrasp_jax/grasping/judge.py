@@ -92,6 +92,8 @@ __all__ = [
 REASONS = ("success", "missed", "collision", "no seal", "dropped", "lifted others")
 LIFT_DIRECTIONS = ("approach", "up")
 SEAL_MODELS = ("ring", "pressure")
+# Grasps over an object's surface that decide whether the pad can hold it at all (`holdable`).
+HOLD_SAMPLES = 256
 GRAVITY = 9.81
 
 
@@ -492,6 +494,22 @@ class JudgeWorld:
         )
         return {f.name: np.asarray(getattr(result, f.name))[:n] for f in dataclasses.fields(result)}
 
+    def holdable(self, index: int, n_grasps: int = HOLD_SAMPLES, seed: int = 0) -> bool:
+        """Whether any grasp of the pad could hold object `index`, whatever the method: `n_grasps`
+        grasps spread evenly over its surface, each along the inward face normal, judged on the
+        object alone as the oracle does (no neighbours, no path): does one seal with a force at
+        least the object's weight? An object none holds is beyond the gripper (the benchmark
+        reports attempts at it apart). Cached per mesh, scale and seal settings."""
+        body, mesh = self.bodies[index], self.world_meshes[index]
+        key = (body.shape.mesh_hash, round(float(body.scale), 9), self.config.seal_model,
+               self.config.min_pressure, self.config.gripper, n_grasps, seed)  # fmt: skip
+        if key not in _HOLDABLE:
+            points, faces = trimesh.sample.sample_surface_even(mesh, n_grasps, seed=seed)
+            result = self.qualities(index, points, -mesh.face_normals[faces])
+            seals, force = self.config.seal(result)
+            _HOLDABLE[key] = bool(np.any(seals & (force >= self.weight(index))))
+        return _HOLDABLE[key]
+
     def weight(self, index: int) -> float:
         """[N] object `index`'s weight (its collision shape's volume at the physics' density)."""
         body = self.bodies[index]
@@ -647,6 +665,8 @@ def _pose_matrix(body: Body) -> np.ndarray:
     return pose
 
 
+# `JudgeWorld.holdable`, once per (mesh, scale, seal settings): scenes reuse the same objects.
+_HOLDABLE: dict[tuple, bool] = {}
 # Budgets measured once per (mesh, scale): scenes reuse the same objects.
 _BUDGETS: dict[tuple[str, float], tuple[int, int, int]] = {}
 
