@@ -7,7 +7,13 @@ import math
 import numpy as np
 import pytest
 
-from vacgrasp_jax.sim.pad import pad_layout, rest_vertices, triangle_corners, vertex_index
+from vacgrasp_jax.sim.pad import (
+    pad_layout,
+    rest_vertices,
+    sealed_radius,
+    triangle_corners,
+    vertex_index,
+)
 from vacgrasp_jax.types import Gripper
 
 
@@ -173,3 +179,25 @@ def test_custom_gripper_scales_the_pad():
 def test_invalid_gripper_raises(kwargs):
     with pytest.raises(ValueError, match="Gripper"):
         Gripper(**kwargs)
+
+
+def test_sealed_radius_is_the_least_reach_of_a_spoke():
+    gripper = Gripper()
+    layout = pad_layout(gripper)
+    full = np.ones(layout.n_vertices, bool)
+    assert float(sealed_radius(full, gripper)) == pytest.approx(gripper.vacuum_radius)
+    # One spoke off the surface from its 4th ring on: the ring closes at the 3rd ring's arc.
+    cut = full.copy()
+    cut[vertex_index(np.array(5), np.arange(4, layout.n_rings + 1), layout.n_rings)] = False
+    assert float(sealed_radius(cut, gripper)) == pytest.approx(layout.ring_arcs[2])
+    # A gap that reopens further out does not count: contact must reach out without a break.
+    gap = full.copy()
+    gap[vertex_index(np.array(9), np.array(2), layout.n_rings)] = False
+    assert float(sealed_radius(gap, gripper)) == pytest.approx(layout.ring_arcs[0])
+    # Off the surface outside Reg.V only: a full seal. The centre off it: none.
+    outer = full.copy()
+    outer[vertex_index(np.array(0), np.array(layout.n_rings), layout.n_rings)] = False
+    assert float(sealed_radius(outer, gripper)) == pytest.approx(gripper.vacuum_radius)
+    centre = full.copy()
+    centre[0] = False
+    assert float(sealed_radius(centre, gripper)) == 0.0

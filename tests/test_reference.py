@@ -66,6 +66,8 @@ def compare(meshes: dict, cone: float = CONE) -> dict:
         centers, approaches = random_grasps(mesh, GRASPS_PER_MESH, seed, cone)
         fast = jax.device_get(grasp_quality(mesh, centers, approaches, GRIPPER, settings=SETTINGS))
         exact = grasp_quality_reference(mesh, centers, approaches, GRIPPER, settings=SETTINGS)
+        # One projection, so one sealed ring (the QP does not enter it).
+        np.testing.assert_array_equal(fast.sealed_radius, exact.sealed_radius)
         rows["name"] += [name] * GRASPS_PER_MESH
         rows["q_jax"].append(fast.q)
         rows["q_ref"].append(exact.q)
