@@ -501,12 +501,13 @@ class JudgeWorld:
         least the object's weight? An object none holds is beyond the gripper (the benchmark
         reports attempts at it apart). Cached per mesh, scale and seal settings."""
         body, mesh = self.bodies[index], self.world_meshes[index]
-        key = (body.shape.mesh_hash, round(float(body.scale), 9), self.config.seal_model,
-               self.config.min_pressure, self.config.gripper, n_grasps, seed)  # fmt: skip
+        config = self.config
+        key = (body.shape.mesh_hash, round(float(body.scale), 9), config.seal_model,
+               config.min_pressure, config.gripper, config.physics.density, n_grasps, seed)  # fmt: skip
         if key not in _HOLDABLE:
             points, faces = trimesh.sample.sample_surface_even(mesh, n_grasps, seed=seed)
             result = self.qualities(index, points, -mesh.face_normals[faces])
-            seals, force = self.config.seal(result)
+            seals, force = config.seal(result)
             _HOLDABLE[key] = bool(np.any(seals & (force >= self.weight(index))))
         return _HOLDABLE[key]
 
