@@ -47,3 +47,16 @@ def test_the_static_view_sees_the_top_of_the_tallest_object():
     view = observe_scene(scene, library, config)
     assert view.too_near
     assert _centre_depth(view) == 0.0 and not view.mask[h // 2, w // 2]
+
+
+def test_the_table_s_noise_is_not_an_object():
+    """At 4 σ a few of the table's ~200,000 pixels pass the object threshold on noise alone; the
+    mask keeps only regions of at least `min_object_pixels`, so it holds the object and nothing
+    else."""
+    scene, library = _tower(0.05)
+    view = observe_scene(scene, library, ViewConfig(), seed=0)
+    h, w = view.depth.shape
+    raw = view.valid & (view.points[..., 2] > ViewConfig().object_threshold)
+    far = np.hypot(view.points[..., 0], view.points[..., 1]) > 0.1  # well off the 6 cm column
+    assert np.count_nonzero(raw & far) > 0  # noise specks on the table
+    assert not np.any(view.mask & far) and view.mask[h // 2, w // 2]

@@ -6,12 +6,14 @@ near range) is 0.35 m above the table: more than the tallest object a scene hold
 YCB bench object, the Windex bottle, stands 0.32 m upright at the scenes' largest scale, 1.2). A
 surface nearer than the near range reads 0, as on the sensor, and the view says so (`too_near`).
 The 0.8 m table fills most of the 70° × 60° view; a pixel covers 2.3 mm on the table, 2.1 mm on a
-10 cm top. Its image is the
-exact first-hit depth of every object and the table (`world.camera.render_depth`, the renderer
-of dataset synthesis), with the Gaussian depth noise of `Camera.noise` (2 mm, as in synthesis),
-back-projected to a cloud in the world frame. Pixels whose observed point lies more than
-`object_threshold` above the table top form the object mask, from which policies draw their
-candidates: it uses only the observation (the table's known plane), not the scene's ground truth.
+10 cm top. Its image is the exact first-hit depth of every object and the table
+(`world.camera.render_depth`, the renderer of dataset synthesis), with the Gaussian depth noise
+of `Camera.noise` (2 mm, as in synthesis), back-projected to a cloud in the world frame. Pixels
+whose observed point lies more than `object_threshold` above the table top, in connected regions
+of at least `min_object_pixels` (a few of the table's own pixels pass the threshold on noise
+alone, and a flat table under one scored as a perfect grasp), form the object mask, from which
+policies draw their candidates: it uses only the observation (the table's known plane), not the
+scene's ground truth.
 
 Compiles: the scene's faces are padded to a power of two (and the renderer's tile budget sized
 from it), so scenes of similar size, and the same scene as objects are removed, share one program.
@@ -27,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import trimesh
+from scipy import ndimage
 
 from vacgrasp_jax.grasping.scenes import Scene
 from vacgrasp_jax.world.camera import (
@@ -57,13 +60,17 @@ class ViewConfig:
       height: [m] of the camera above the table top, looking straight down at its centre.
       table_size: [m] side of the table drawn in the image (the scenes' default table).
       object_threshold: [m] an observed point this far above the table is an object pixel (4 σ of
-        the default noise: the table's own noise almost never passes it).
+        the default noise: the table's own noise passes it at ~3 in 100,000 pixels).
+      min_object_pixels: object pixels in a connected region of fewer pixels are the table's
+        noise (a few of its pixels pass the threshold in every view), not an object: 16 pixels
+        are ~0.8 cm² on the table, far less than any pad can grasp.
     """
 
     camera: Camera = KINECT_V2
     height: float = 0.85
     table_size: float = 0.8
     object_threshold: float = 0.008
+    min_object_pixels: int = 16
 
     @property
     def reach(self) -> float:
@@ -84,7 +91,8 @@ class SceneView:
       depth: (H, W) float32 noisy depth [m], 0 = no return.
       points: (H, W, 3) float32 the cloud in the world frame [m] (rows of `depth`).
       valid: (H, W) bool, a return.
-      mask: (H, W) bool, object pixels (observed more than `object_threshold` above the table).
+      mask: (H, W) bool, object pixels (observed more than `object_threshold` above the table, in
+        regions of at least `min_object_pixels`).
       camera: the intrinsics (noise set to 0: the image already has it).
       pose: (4, 4) camera-to-world.
       overflow: the renderer dropped faces (its tile budget ran out); the image may have holes.
@@ -139,6 +147,17 @@ def _cloud(depth, pose, camera, threshold):
     return points, valid, valid & (points[..., 2] > threshold)
 
 
+def _without_specks(mask: np.ndarray, least: int) -> np.ndarray:
+    """`mask` less its connected regions (8-connected) of fewer than `least` pixels."""
+    labels, count = ndimage.label(mask, structure=np.ones((3, 3), bool))
+    if count == 0:
+        return mask
+    sizes = np.bincount(labels.ravel())
+    keep = sizes >= least
+    keep[0] = False
+    return keep[labels]
+
+
 def observe_scene(
     scene: Scene,
     library: Mapping[str, trimesh.Trimesh],
@@ -173,7 +192,7 @@ def observe_scene(
         depth=np.asarray(host[0]),
         points=np.asarray(host[1]),
         valid=np.asarray(host[2]),
-        mask=np.asarray(host[3]),
+        mask=_without_specks(np.asarray(host[3]), config.min_object_pixels),
         camera=camera.replace(noise=0.0),
         pose=pose,
         overflow=bool(overflow),
