@@ -151,14 +151,15 @@ def step(policy: Policy, state: RoundState, env: Env) -> tuple[RoundState, Attem
     else:
         point, approach, score = ranked.points[0], ranked.approaches[0], ranked.scores[0]
         outcome = json_safe(world.judge(point, approach).to_dict())
-        if outcome["target"] is not None:
-            target = state.scene.objects[outcome["target"]]
-            # Beyond the gripper: no grasp of the pad holds this object (`JudgeWorld.holdable`).
-            outcome["target_name"] = target.name
-            outcome["target_holdable"] = world.holdable(outcome["target"])
         for stage, s in outcome.pop("stage_s", {}).items():
             seconds[f"judge.{stage}"] = round(s, 4)
         lap("judge")
+        if outcome["target"] is not None:
+            # Beyond the gripper: no grasp of the pad holds this object (`JudgeWorld.holdable`;
+            # the benchmark's bookkeeping, not the judge's: timed apart, once per object).
+            outcome["target_name"] = state.scene.objects[outcome["target"]].name
+            outcome["target_holdable"] = world.holdable(outcome["target"])
+            lap("holdable")
     attempt = Attempt(
         index=state.attempts,
         objects=len(state.scene.objects),
