@@ -496,16 +496,16 @@ class JudgeWorld:
 
     def holdable(self, index: int, n_grasps: int = HOLD_SAMPLES, seed: int = 0) -> bool:
         """Whether any grasp of the pad could hold object `index`, whatever the method: `n_grasps`
-        grasps spread evenly over its surface, each along the inward face normal, judged on the
-        object alone as the oracle does (no neighbours, no path): does one seal with a force at
-        least the object's weight? An object none holds is beyond the gripper (the benchmark
-        reports attempts at it apart). Cached per mesh, scale and seal settings."""
+        grasps drawn over its surface (uniformly by area), each along the inward face normal,
+        judged on the object alone as the oracle does (no neighbours, no path): does one seal with
+        a force at least the object's weight? An object none holds is beyond the gripper (the
+        benchmark reports attempts at it apart). Cached per mesh, scale and seal settings."""
         body, mesh = self.bodies[index], self.world_meshes[index]
         config = self.config
         key = (body.shape.mesh_hash, round(float(body.scale), 9), config.seal_model,
                config.min_pressure, config.gripper, config.physics.density, n_grasps, seed)  # fmt: skip
         if key not in _HOLDABLE:
-            points, faces = trimesh.sample.sample_surface_even(mesh, n_grasps, seed=seed)
+            points, faces = trimesh.sample.sample_surface(mesh, n_grasps, seed=seed)
             result = self.qualities(index, points, -mesh.face_normals[faces])
             seals, force = config.seal(result)
             _HOLDABLE[key] = bool(np.any(seals & (force >= self.weight(index))))
