@@ -111,13 +111,21 @@ def test_the_seal_of_a_box_centre_and_of_its_edge(single, edge, reason):
     )
 
 
-def test_a_thin_rod_does_not_seal():
+def test_a_thin_rod_is_held_by_the_ring_the_pad_wraps_round_it():
+    """An 8 mm rod on the table: the pad wraps round it (by arc length, 6 mm reach ~86° round the
+    rod) and closes a 6 mm ring on it, 3.5 N for its 4 g; the table beside it, below the pad's
+    contact on the rod, is not between pad and rod. Under the fixed cut (p ≥ 0.8) it has no seal:
+    p is 0.08."""
     rod = trimesh.creation.cylinder(radius=0.004, height=0.15)
     rod.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [0, 1, 0]))
     body = Body(collision_shape(rod, "rod", pieces="hull"), 1.0, np.array([0, 0, 0.004]), UPRIGHT)
     outcome = judge_grasp(JudgeWorld([rod], [body], CONFIG), [0.0, 0.0, 0.008], DOWN)
-    assert outcome.target == 0 and outcome.reason == "no seal"
+    assert outcome.target == 0 and outcome.reason == "success"
+    assert outcome.sealed_radius == pytest.approx(0.006, abs=1e-6) and outcome.occluded_by == ()
     assert outcome.p < 0.2
+    literal = dataclasses.replace(CONFIG, seal_model="pressure")
+    outcome = judge_grasp(JudgeWorld([rod], [body], literal), [0.0, 0.0, 0.008], DOWN)
+    assert outcome.reason == "no seal"
 
 
 @pytest.mark.parametrize(("x", "reason"), [(0.08, "collision"), (0.12, "success")])

@@ -464,7 +464,9 @@ class JudgeWorld:
         in_pad = rho <= g.pad_radius + 1e-9
         others = [k for k in range(self.n_objects) if k != target]
         covered = tuple(k for k in others if np.any(in_pad & (np.abs(s[k]) <= h)))
-        in_vacuum = rho <= g.vacuum_radius + 1e-9
+        # Only rays that meet the target count: where one misses it (beside a thin or curved
+        # object, which the pad wraps round by arc length), nothing lies between pad and target.
+        in_vacuum = (rho <= g.vacuum_radius + 1e-9) & np.isfinite(s[target])
         front = s[target] - config.occlusion_tolerance
         occluders = []
         for k, hit in [(k, s[k]) for k in others] + [("table", s_table)]:
