@@ -17,6 +17,7 @@ from vacgrasp_jax.grasping.benchmark import (
     PAPER_TABLE_II,
     BenchmarkConfig,
     BenchmarkError,
+    JudgeSection,
     MethodsSection,
     ObjectsSection,
     RoundsSection,
@@ -148,6 +149,10 @@ def test_bad_configs_are_refused_in_one_line():
         dataclasses.replace(CONFIG, methods=MethodsSection(names=("gqcnn",)))
     with pytest.raises(ConfigError, match="levels"):
         dataclasses.replace(CONFIG, scenes=ScenesSection(levels=(0, 10)))
+    with pytest.raises(ConfigError, match="max_tilt_deg"):
+        dataclasses.replace(CONFIG, methods=MethodsSection(max_tilt_deg=0.0))
+    with pytest.raises(ConfigError, match="pre_grasp"):
+        dataclasses.replace(CONFIG, judge=JudgeSection(pre_grasp=-0.1))
 
 
 def _untimed(path):

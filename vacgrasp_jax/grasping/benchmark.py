@@ -197,6 +197,16 @@ class BenchmarkConfig:
         ):
             if value < 1:
                 raise ConfigError(f"{key}: must be >= 1, got {value}")
+        if not 0 < self.methods.max_tilt_deg <= 180:
+            raise ConfigError(
+                f"methods.max_tilt_deg: must be in (0, 180], got {self.methods.max_tilt_deg}"
+            )
+        for key, value in (
+            ("judge.pre_grasp", self.judge.pre_grasp),
+            ("judge.min_pressure", self.judge.min_pressure),
+        ):
+            if not value >= 0:
+                raise ConfigError(f"{key}: must be >= 0, got {value}")
 
     def scene_config(self) -> SceneConfig:
         s = self.scenes
