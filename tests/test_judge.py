@@ -233,6 +233,7 @@ def test_what_no_grasp_of_the_pad_holds_is_beyond_the_gripper():
     so it is beyond the gripper there. A 10 cm box is held either way."""
     die, box_top = box((0.017, 0.017, 0.017)), box((0.1, 0.1, 0.05))
     literal = dataclasses.replace(CONFIG, seal_model="pressure")
-    assert world(die).holdable(0) and world(box_top).holdable(0)
-    assert not world(die, config=literal).holdable(0)
-    assert world(box_top, config=literal).holdable(0)
+    n = CONFIG.settings.batch_size  # grasps drawn: one batch, the module's one compile
+    assert world(die).holdable(0, n) and world(box_top).holdable(0, n)
+    assert not world(die, config=literal).holdable(0, n)
+    assert world(box_top, config=literal).holdable(0, n)
