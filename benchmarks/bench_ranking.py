@@ -157,15 +157,11 @@ def main(argv=None) -> int:
         reasons = collections.Counter(r["reason"] for r in rows if not r["success"])
         sealable = [r["top10_sealable"] for r in rows if "top10_sealable" in r]
         rho = [r["spearman"] for r in rows if "spearman" in r]
-        print(
-            f"| {method} | {wins}/{len(rows)} | "
-            f"{', '.join(f'{k} {n}' for k, n in sorted(reasons.items())) or '—'} | "
-            f"{statistics.mean(sealable):.2f} | "
-            f"{statistics.median(rho) if rho else float('nan'):.2f} | "
-            f"{statistics.median(r['plan_s'] for r in rows):.2f} |"
-            if sealable
-            else f"| {method} | {wins}/{len(rows)} | {dict(reasons)} | — | — | — |"
-        )
+        failures = ", ".join(f"{k} {n}" for k, n in sorted(reasons.items())) or "—"
+        top10 = f"{statistics.mean(sealable):.2f}" if sealable else "—"
+        spearman = f"{statistics.median(rho):.2f}" if rho else "—"
+        plan = statistics.median(r["plan_s"] for r in rows)
+        print(f"| {method} | {wins}/{len(rows)} | {failures} | {top10} | {spearman} | {plan:.2f} |")
     if args.json:
         Path(args.json).write_text(json.dumps(records, indent=1))
     return 0

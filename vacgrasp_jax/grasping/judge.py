@@ -211,10 +211,11 @@ class JudgeConfig:
 
     def seal_radius(self, quality: Mapping[str, np.ndarray]) -> np.ndarray:
         """[m] the radius within which a neighbour in front of the target breaks the seal: the
-        sealed ring, or Reg.V's r_v for seal_model "pressure"."""
+        sealed ring, or all of Reg.V for seal_model "pressure" (inf: the judge's geometry lists
+        occluders on Reg.V's rays only)."""
         ring = np.asarray(quality["sealed_radius"], np.float64)
         if self.seal_model == "pressure":
-            return np.full_like(ring, self.gripper.vacuum_radius + 1e-9)
+            return np.full_like(ring, np.inf)
         return ring
 
 
