@@ -90,3 +90,61 @@ def test_cli_evaluate_rejects_bad_runs(capsys, tmp_path):
     code = main(["evaluate", "--run", f"a={tmp_path / 'missing'}", "--data", str(tmp_path), "--out", str(tmp_path / "r")])  # fmt: skip
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and err[0].startswith("vacgrasp: error:"), err
+
+
+def _write(path, q_values, splits=("train",), seed=0):
+    from vacgrasp_jax.data.dataset import DatasetWriter, empty_records
+
+    rng = np.random.default_rng(seed)
+    with DatasetWriter(path, {"name": str(path.name)}) as writer:
+        for unit, split in enumerate(splits):
+            records = empty_records(len(q_values))
+            records["q"] = np.asarray(q_values, np.float32)
+            records["patch"] = rng.standard_normal(records["patch"].shape).astype(np.float32)
+            records["index"] = np.arange(len(q_values), dtype=np.int32)
+            writer.write_unit(unit, split, records)
+        writer.finish()
+
+
+def test_mixed_batches_share_rows_and_keep_each_folders_cut(tmp_path):
+    from vacgrasp_jax.learn.experiment import _stream
+
+    _write(tmp_path / "single", np.linspace(0.0, 1.0, 40), ("train", "train", "test"))
+    _write(tmp_path / "clutter", [0.0, 0.0, 0.1, 0.6] * 10, seed=1)
+    data = {
+        "source": str(tmp_path / "single"),
+        "mix": [str(tmp_path / "clutter")],
+        "mix_fractions": [0.25],
+        "mix_min_q": [-1.0],
+    }
+    experiment = config_from_dict(
+        {**EXPERIMENT, "data": data, "train": {**EXPERIMENT["train"], "batch_size": 16}},
+        schema=TrainExperiment,
+    )
+    stream = _stream(experiment)
+    batches = stream.make_batches(0)
+    first = [next(batches) for _ in range(4)]
+    patches, q, keep = first[0]
+    assert patches.shape == (16, 3, 24, 24) and q.shape == keep.shape == (16,)
+    # 12 rows of the single-object data, all with q > 0.3 (its reader's cut), then 4 of clutter,
+    # zeros included, all trained on.
+    assert np.all(q[:12] > 0.3) and np.all(keep)
+    clutter_q = np.concatenate([b[1][12:] for b in first])
+    assert (clutter_q == 0).any()
+    # A resumed stream gives the batches of the uninterrupted one.
+    again = next(stream.make_batches(3))
+    for a, b in zip(again, first[3]):
+        np.testing.assert_array_equal(a, b)
+    assert len(stream.validation()) == 1  # validation stays on the source's test split
+
+
+def test_mix_config_errors():
+    base = {**EXPERIMENT, "data": {"source": "data/x"}}
+    for data, key in (
+        ({"mix": ["a"]}, "mix_fractions"),
+        ({"mix": ["a"], "mix_fractions": [1.0]}, "mix_fractions"),
+        ({"mix": ["a"], "mix_fractions": [0.5], "mix_min_q": [0.1, 0.2]}, "mix_min_q"),
+        ({"source": "synthesize", "mix": ["a"], "mix_fractions": [0.5]}, "mix"),
+    ):
+        with pytest.raises(ConfigError, match=key):
+            config_from_dict({**base, "data": {**base["data"], **data}}, schema=TrainExperiment)

@@ -365,3 +365,37 @@ def test_shipped_weights_load_by_name_and_reproduce_their_run(name):
         predictor.predict_numpy(check_patches()), meta["check_predictions"], rtol=0, atol=1e-5
     )
     assert len(meta["dataset"]["manifest_sha256"]) == 64 and meta["held_out"]["r2"] > 0.5
+
+
+def test_a_fine_tune_starts_from_the_given_model(reference_run, tmp_path):
+    import dataclasses
+
+    from vacgrasp_jax.learn.train import _from_model
+
+    _, fresh = init_train_state(MODEL, CONFIG)
+    started = _from_model(fresh, str(reference_run.out_dir), MODEL)
+    best = load_model(reference_run.out_dir)
+    _, params, stats = nnx.split(best.model, nnx.Param, nnx.BatchStat)
+    for a, b in zip(_params(started.params), _params(params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(_params(started.batch_stats), _params(stats), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert int(started.step) == 0  # the optimizer starts afresh
+    with pytest.raises(CheckpointError, match="train.init"):
+        _from_model(fresh, str(reference_run.out_dir), model_config("tiny"))
+    # Through train(): one step of a fine-tune moves the given model's parameters, not fresh ones.
+    config = dataclasses.replace(CONFIG, steps=1, init=str(reference_run.out_dir))
+    tuned = train(MODEL, config, make_batches, None, tmp_path / "tuned", progress=None)
+    moved = [np.max(np.abs(a - b)) for a, b in zip(_params(tuned.state.params), _params(params))]
+    from_fresh = [
+        np.max(np.abs(a - b)) for a, b in zip(_params(tuned.state.params), _params(fresh.params))
+    ]
+    assert max(moved) < max(from_fresh)
+
+
+def test_a_keep_mask_overrides_the_quality_cut():
+    patches, q = PATCHES[:4], np.array([0.0, 0.2, 0.5, 0.9], np.float32)
+    _, _, weight = pad_batch(patches, q, 6, 0.3)
+    assert weight.tolist() == [0, 0, 1, 1, 0, 0]
+    _, _, weight = pad_batch(patches, q, 6, 0.3, np.array([True, True, False, True]))
+    assert weight.tolist() == [1, 1, 0, 1, 0, 0]

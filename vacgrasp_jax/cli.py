@@ -551,6 +551,37 @@ def _cmd_synthesize(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_synthesize_clutter(args: argparse.Namespace) -> int:
+    from vacgrasp_jax.data.config import ConfigError
+    from vacgrasp_jax.data.dataset import DatasetError
+    from vacgrasp_jax.grasping.clutter_data import load_clutter_config, synthesize_clutter
+    from vacgrasp_jax.grasping.physics import PhysicsError
+    from vacgrasp_jax.grasping.scenes import SceneError
+
+    try:
+        config = load_clutter_config(args.config, args.set)
+    except (ConfigError, OSError) as error:
+        raise CliError(str(error)) from None
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"{out}: output is not a folder")
+    try:
+        totals = synthesize_clutter(config, out, progress=None if args.quiet else _progress)
+    except (DatasetError, SceneError, PhysicsError, ConfigError) as error:
+        raise CliError(str(error)) from None
+    except PermissionError as error:
+        raise CliError(f"{out}: cannot write: {error.strerror}") from None
+    if args.json:
+        print(json.dumps(totals))
+    else:
+        print(
+            f"{out}: {totals['grasps']} grasps in {totals['units']} views ({totals['kept']} with "
+            f"q > 0.3), {totals['bytes'] / 1e6:.1f} MB; {totals['computed_views']} views "
+            f"computed in {totals['seconds']:.1f} s"
+        )
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from vacgrasp_jax.data.config import ConfigError
     from vacgrasp_jax.data.dataset import DatasetError
@@ -1020,6 +1051,21 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--quiet", action="store_true", help="no progress bar")
     synth.add_argument("--json", action="store_true", help="print the totals as JSON")
     synth.set_defaults(run=_cmd_synthesize)
+
+    clutter = add_command(
+        "synthesize-clutter",
+        help="synthesise labelled candidates in clutter scenes, as the benchmark sees them",
+    )
+    clutter.add_argument(
+        "--config", required=True, help="TOML (experiments/clutter_ycb_bench.toml)"
+    )
+    clutter.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value"
+    )
+    clutter.add_argument("--out", required=True, help="dataset folder (resumed when it exists)")
+    clutter.add_argument("--quiet", action="store_true", help="no progress lines")
+    clutter.add_argument("--json", action="store_true", help="print the totals as JSON")
+    clutter.set_defaults(run=_cmd_synthesize_clutter)
 
     train = add_command(
         "train", help="train the GA-CNN and the CNN (from a dataset, or synthesising as it goes)"

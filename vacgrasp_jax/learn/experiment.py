@@ -55,18 +55,48 @@ class DataConfig:
       val_grasps: validate on at most this many kept test grasps, a fixed seeded sample across
         the test objects (dataset folders; 0: the whole test split).
       prefetch: batches synthesised ahead of the training step ("synthesize").
+      mix: more dataset folders whose train splits share every batch with `source` (e.g. the
+        clutter data of `grasping.clutter_data`, single-object data at other noise levels).
+      mix_fractions: each `mix` folder's share of a batch (rounded to rows; `source` has the
+        rest, at least one row).
+      mix_min_q: each `mix` folder's training cut, q > min_q (empty: `train.min_q` for all;
+        -1 trains on every record, the zeros included). Validation stays on `source`'s test split.
     """
 
     source: str = "synthesize"
     val_units: int = 4
     val_grasps: int = 0
     prefetch: int = 2
+    mix: tuple[str, ...] = ()
+    mix_fractions: tuple[float, ...] = ()
+    mix_min_q: tuple[float, ...] = ()
 
     def __post_init__(self):
         _require(bool(self.source.strip()), "source", "must not be empty")
         _require(self.val_units >= 1, "val_units", f"must be >= 1, got {self.val_units}")
         _require(self.val_grasps >= 0, "val_grasps", f"must be >= 0, got {self.val_grasps}")
         _require(self.prefetch >= 1, "prefetch", f"must be >= 1, got {self.prefetch}")
+        _require(
+            len(self.mix_fractions) == len(self.mix),
+            "mix_fractions",
+            f"one per mix folder ({len(self.mix)}), got {len(self.mix_fractions)}",
+        )
+        _require(
+            all(f > 0 for f in self.mix_fractions) and sum(self.mix_fractions) < 1,
+            "mix_fractions",
+            f"each > 0, summing to < 1, got {list(self.mix_fractions)}",
+        )
+        _require(
+            len(self.mix_min_q) in (0, len(self.mix)),
+            "mix_min_q",
+            f"empty or one per mix folder ({len(self.mix)}), got {len(self.mix_min_q)}",
+        )
+        _require(
+            all(-1 <= m < 1 for m in self.mix_min_q),
+            "mix_min_q",
+            f"each in [-1, 1), got {list(self.mix_min_q)}",
+        )
+        _require(not (self.mix and self.synthesize), "mix", "needs source to be a dataset folder")
 
     @property
     def synthesize(self) -> bool:
@@ -170,11 +200,17 @@ def _check_augment(experiment: TrainExperiment, wrench_frame: str) -> None:
 class _DatasetStream:
     """Batches of a dataset folder's train split; validation on its test split."""
 
-    def __init__(self, experiment: TrainExperiment):
-        self.path = Path(experiment.data.source)
+    def __init__(
+        self,
+        experiment: TrainExperiment,
+        path: str | None = None,
+        batch: int | None = None,
+        min_q: float | None = None,
+    ):
+        self.path = Path(experiment.data.source if path is None else path)
         self.train = open_dataset(self.path, split="train")
-        self.batch = experiment.train.resolved().batch_size
-        self.min_q = experiment.train.min_q
+        self.batch = experiment.train.resolved().batch_size if batch is None else batch
+        self.min_q = experiment.train.min_q if min_q is None else min_q
         self.seed = experiment.seed
         self.val_grasps = experiment.data.val_grasps
         frame = (self.train.config or {}).get("gripper", {}).get("wrench_frame", "contact")
@@ -212,6 +248,53 @@ class _DatasetStream:
         return batches
 
 
+class _MixedStream:
+    """Every batch shares its rows between `source` and the `mix` folders (`DataConfig.mix`), each
+    row weighted by its own folder's cut: (patches, q, keep) batches."""
+
+    def __init__(self, experiment: TrainExperiment):
+        data = experiment.data
+        batch = experiment.train.resolved().batch_size
+        sizes = [round(f * batch) for f in data.mix_fractions]
+        if sum(sizes) >= batch or min(sizes) < 1:
+            raise ValueError(
+                f"data.mix_fractions {list(data.mix_fractions)} of a batch of {batch}: "
+                f"every folder needs a row and source at least one (got {sizes})"
+            )
+        cuts = data.mix_min_q or (experiment.train.min_q,) * len(data.mix)
+        self.primary = _DatasetStream(experiment, batch=batch - sum(sizes))
+        self.streams = [self.primary] + [
+            _DatasetStream(experiment, path, size, cut)
+            for path, size, cut in zip(data.mix, sizes, cuts)
+        ]
+
+    def make_batches(self, start_step: int) -> Iterator[tuple[np.ndarray, ...]]:
+        for parts in zip(*(s.make_batches(start_step) for s in self.streams)):
+            patches = np.concatenate([p for p, _ in parts])
+            q = np.concatenate([q for _, q in parts])
+            keep = np.concatenate([q > s.min_q for s, (_, q) in zip(self.streams, parts)])
+            yield patches, q, keep
+
+    def validation(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        return self.primary.validation()
+
+
+def _stream(experiment: TrainExperiment):
+    if experiment.data.synthesize:
+        return _SynthesisStream(experiment)
+    return _MixedStream(experiment) if experiment.data.mix else _DatasetStream(experiment)
+
+
+def _init_for(init: str, network: str) -> str:
+    """`train.init` for one network: "bundled" is that network's bundled weights; a folder
+    holding a run of several networks gives its `<network>/` run."""
+    if init == "bundled":
+        return network
+    if init and (Path(init) / network).is_dir():
+        return str(Path(init) / network)
+    return init
+
+
 def run_experiment(
     experiment: TrainExperiment,
     out_dir: str | Path,
@@ -230,17 +313,16 @@ def run_experiment(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out_dir / "experiment.json", _canonical_json(config_to_dict(experiment)))
-    stream = (
-        _SynthesisStream(experiment) if experiment.data.synthesize else _DatasetStream(experiment)
-    )
+    stream = _stream(experiment)
     validation = stream.validation()
     results = {}
     for network in experiment.networks:
         model_cfg = model_config(experiment.train.preset, cnn=network == "cnn")
         kwargs = {} if progress is None else {"progress": progress}
+        init = _init_for(experiment.train.init, network)
         results[network] = train(
             model_cfg,
-            experiment.train,
+            dataclasses.replace(experiment.train, init=init),
             stream.make_batches,
             (lambda: validation) if validation else None,
             out_dir / network,

@@ -102,6 +102,9 @@ class TrainConfig:
       log_every: progress line and metrics record every this many steps.
       seed: parameter initialisation and dropout randomness.
       min_q: grasps with q ≤ min_q get zero weight in loss and validation (IV-H).
+      init: "" for fresh parameters from `seed`; or a model to start from (a fine-tune): a
+        bundled name or run folder (`checkpoint.load_model`) of this architecture. Its parameters
+        and BatchNorm statistics replace the fresh ones; the optimizer starts afresh.
       augment: "rot90": each training patch turned by a random multiple of 90° about the
         approach (`patches.rotate_patches`), the same grasp at another roll, which keeps its label
         under the roll-invariant quality (`Gripper.wrench_frame="contact"`, the default); "none".
@@ -123,6 +126,7 @@ class TrainConfig:
     log_every: int = 50
     seed: int = 0
     min_q: float = 0.3
+    init: str = ""
     augment: str = "rot90"
     tensorboard: bool = True
 
@@ -322,9 +326,10 @@ def _optimizer_key(cfg: TrainConfig) -> TrainConfig:
 
 
 def pad_batch(
-    patches, q, batch_size: int, min_q: float
+    patches, q, batch_size: int, min_q: float, keep=None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A batch of up to `batch_size` rows → fixed-size arrays and row weights (q > min_q, not pad).
+    """A batch of up to `batch_size` rows → fixed-size arrays and row weights (q > min_q, or
+    `keep` where given: (B,) bool, the rows a source trains on; not pad).
 
     Padding repeats real rows (weight 0), so BatchNorm's batch statistics see only real patches.
     """
@@ -337,7 +342,7 @@ def pad_batch(
         )
     if not 1 <= n <= batch_size:
         raise ValueError(f"batch of {n} rows, expected 1 … {batch_size} (TrainConfig.batch_size)")
-    weight = (q > min_q).astype(np.float32)
+    weight = (q > min_q if keep is None else np.asarray(keep, bool).reshape(n)).astype(np.float32)
     if n < batch_size:
         index = np.arange(batch_size) % n
         patches, q = patches[index], q[index]
@@ -532,6 +537,19 @@ def train(
         checkpoints.close()
 
 
+def _from_model(state: TrainState, init: str, model_cfg: ModelConfig) -> TrainState:
+    """`state` with the parameters and BatchNorm statistics of the model `init` (a fine-tune)."""
+    from vacgrasp_jax.learn.checkpoint import CheckpointError, load_model
+
+    model = load_model(init)
+    if model.model_config != model_cfg:
+        raise CheckpointError(
+            f"train.init: {init} is a {model.model_config.name} model, not {model_cfg.name}"
+        )
+    _, params, batch_stats = nnx.split(model.model, nnx.Param, nnx.BatchStat)
+    return state.replace(params=params, batch_stats=batch_stats)
+
+
 # The bookkeeping fields a resumed run may change; the rest must match the checkpointed run.
 _RESUMABLE_CHANGES = (
     "steps",
@@ -596,6 +614,9 @@ def _run(
     else:
         start_step = 0
         _, state = init_train_state(model_cfg, cfg)
+        if cfg.init:
+            state = _from_model(state, cfg.init, model_cfg)
+            say(f"{model_cfg.name}: starting from {cfg.init}")
         state = placement.state(state)
     checkpoints.write_configs(model_cfg, cfg.to_dict())
     config_meta = {"model_config": model_cfg.to_dict(), "train_config": cfg.to_dict()}
@@ -638,11 +659,11 @@ def _run(
     try:
         while step < cfg.steps:
             try:
-                patches, q = next(batches)
+                patches, q, *keep = next(batches)
             except StopIteration:
                 raise ValueError(f"train_batches ran out at step {step} of {cfg.steps}") from None
             n_rows = len(q)
-            patches, q, weight = pad_batch(patches, q, cfg.batch_size, cfg.min_q)
+            patches, q, weight = pad_batch(patches, q, cfg.batch_size, cfg.min_q, *keep)
             state, metrics = train_step(state, *placement.batch(patches, q, weight))
             step += 1
             n_seen += n_rows
