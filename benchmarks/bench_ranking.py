@@ -47,7 +47,7 @@ from vacgrasp_jax.grasping.loop import _attempt_seeds
 from vacgrasp_jax.grasping.observe import ViewConfig, observe_scene, scene_faces
 from vacgrasp_jax.grasping.policies import METHODS, RankedGrasps, collision_free, make_policy
 from vacgrasp_jax.grasping.scenes import load_scene, object_library, scene_library
-from vacgrasp_jax.learn.checkpoint import load_model
+from vacgrasp_jax.learn.checkpoint import QuarterTurns, load_model
 
 
 def _center_image(view, collision) -> RankedGrasps:
@@ -85,6 +85,11 @@ def main(argv=None) -> int:
     parser.add_argument("--pre-grasp", type=float, default=JudgeConfig().pre_grasp)
     parser.add_argument("--camera-height", type=float, default=ViewConfig().height)
     parser.add_argument("--shared-seed", action="store_true")
+    parser.add_argument("--gacnn", default="gacnn", help="GA-CNN: bundled name or run folder")
+    parser.add_argument("--cnn", default="cnn", help="CNN: bundled name or run folder")
+    parser.add_argument(
+        "--quarter-turns", action="store_true", help="networks: q̂ averaged over 4 quarter turns"
+    )
     parser.add_argument("--json", default=None, help="also write the per-view records here")
     args = parser.parse_args(argv)
 
@@ -99,7 +104,9 @@ def main(argv=None) -> int:
     )
     collision = None if args.no_collision else CollisionConfig(judge=judge)
     view_config = ViewConfig(height=args.camera_height)
-    models = {"gacnn": load_model("gacnn"), "cnn": load_model("cnn")}
+    models = {"gacnn": load_model(args.gacnn), "cnn": load_model(args.cnn)}
+    if args.quarter_turns:
+        models = {name: QuarterTurns(model) for name, model in models.items()}
     policies = {
         m: None
         if m == "center-image"

@@ -231,3 +231,19 @@ def test_noisy_patch_of_a_plate():
     spread = patch[2].std()
     assert abs(patch[2].mean()) < 3 * spread / PATCH_SIZE
     assert 0.5 < spread / (0.002 / np.sqrt(per_cell)) < 1.5
+
+
+def test_quarter_turn_averaging_is_turn_invariant():
+    from vacgrasp_jax.learn.checkpoint import QuarterTurns
+
+    def lopsided(patches):  # a "network" that sees the patch's left half only
+        return jnp.sum(patches[:, 2, :, :12], axis=(-2, -1)) + jnp.sum(patches[:, 0, :3], (-2, -1))
+
+    patches = jax.random.normal(jax.random.key(0), (5, 3, 24, 24))
+    averaged = QuarterTurns(lopsided)
+    turned = rotate_patches(patches, jnp.array([1, 2, 3, 0, 1]))
+    assert not np.allclose(lopsided(turned), lopsided(patches))
+    np.testing.assert_allclose(averaged(turned), averaged(patches), rtol=1e-5, atol=1e-5)
+    expected = np.mean([lopsided(rotate_patches(patches, k)) for k in range(4)], axis=0)
+    np.testing.assert_allclose(averaged(patches), expected, rtol=1e-5, atol=1e-4)
+    assert averaged(patches[0]).shape == ()

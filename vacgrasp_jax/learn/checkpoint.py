@@ -33,6 +33,7 @@ from flax import nnx
 
 from vacgrasp_jax.data.dataset import write_json
 from vacgrasp_jax.learn.models import ModelConfig, abstract_model
+from vacgrasp_jax.world.patches import rotate_patches
 
 CHECKPOINTS = "checkpoints"
 MODEL_CONFIG_FILE = "model_config.json"
@@ -356,6 +357,29 @@ class Predictor:
                 )
             out[start : start + size] = np.asarray(self.predict(chunk))[:size]
         return out
+
+
+@dataclasses.dataclass(frozen=True)
+class QuarterTurns:
+    """A predictor's q̂ averaged over the four quarter turns of each patch (`rotate_patches`).
+
+    Under the roll-invariant quality (`Gripper.wrench_frame="contact"`) a turned patch is the same
+    grasp at another roll, with the same q: the average is exact in the labels and takes out the
+    part of the network's error that is not turn-invariant, for 4× the network's work.
+    """
+
+    predictor: Any
+
+    def predict(self, patches: jax.Array) -> jax.Array:
+        patches = jnp.asarray(patches, jnp.float32)
+        single = patches.ndim == 3
+        patches = patches[None] if single else patches
+        predict = getattr(self.predictor, "predict", self.predictor)
+        turned = jnp.concatenate([rotate_patches(patches, k) for k in range(4)])
+        q = jnp.mean(jnp.reshape(predict(turned), (4, -1)), axis=0)
+        return q[0] if single else q
+
+    __call__ = predict
 
 
 def load_model(name_or_dir: str | Path, which: str = "best") -> Predictor:
