@@ -147,3 +147,15 @@ def test_synthesis_resumes_to_the_same_bytes(tmp_path):
         ).read_bytes()
     records = next(open_dataset(tmp_path / "a", split="train").iter_batches(64, min_q=None))
     assert len(records["q"]) == first["records"]
+
+
+def test_a_clutter_without_a_layout_is_listed_not_fatal(tmp_path):
+    config = ClutterDataConfig(
+        objects=ObjectsSection(names=("box", "can")),
+        scenes=ScenesSection(levels=(1,), n_clutters=1, n_objects=40, pieces="hull"),
+    )
+    totals = synthesize_clutter(config, tmp_path / "d")
+    assert totals["units"] == totals["computed_views"] == 0
+    manifest = json.loads((tmp_path / "d" / "manifest.json").read_text())
+    assert list(manifest["skipped"]) == ["level 1 seed 1000"]
+    assert "no layout" in manifest["skipped"]["level 1 seed 1000"]

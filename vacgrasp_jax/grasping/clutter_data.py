@@ -262,9 +262,12 @@ def synthesize_clutter(
 ) -> dict:
     """Write the clutter dataset of `config` to `out` (resumed when it exists; see the module doc).
 
+    A clutter that cannot be laid out (`scenes.make_scene` finds no layout for the objects it
+    drew) is listed among the manifest's skipped inputs.
+
     Returns the manifest's totals plus "computed_views" and "seconds".
     Raises:
-      SceneError: no training objects, or a scene that cannot be made.
+      SceneError: no training objects.
       DatasetError: `out` holds another dataset, or cannot be written.
     """
     say = progress or (lambda _: None)
@@ -282,7 +285,13 @@ def synthesize_clutter(
                 if set(ids) <= writer.done_units():
                     continue
                 say(f"level {level}, clutter {k + 1}/{config.scenes.n_clutters}")
-                scene = make_scene(level, config.scenes.first_seed + k, library, scene_config)
+                seed = config.scenes.first_seed + k
+                try:
+                    scene = make_scene(level, seed, library, scene_config)
+                except SceneError as error:  # no layout for these objects: listed, not fatal
+                    writer.skip(f"level {level} seed {seed}", error)
+                    say(f"skipped: {error}")
+                    continue
                 n_faces = scene_faces(scene, library)
                 for v, unit in enumerate(ids):
                     noise, draw, removal = _seeds(config, level, k, v)
