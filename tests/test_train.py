@@ -340,6 +340,9 @@ def test_bundled_weights_load_and_predict_as_their_run(reference_run, tmp_path):
     assert bundled.meta["check_predictions"] == np.asarray(run.predict(patches)).tolist()
     assert bundled.model_config == run.model_config and bundled.meta["x"] == 1
     assert bundled.step == run.step
+    # A folder in that format loads by its path too (weights kept beside the shipped ones).
+    by_path = load_model(folder)
+    np.testing.assert_array_equal(by_path.predict_numpy(patches), run.predict_numpy(patches))
 
 
 def test_load_model_by_name_errors(tmp_path, monkeypatch):

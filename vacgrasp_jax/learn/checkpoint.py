@@ -386,7 +386,8 @@ def load_model(name_or_dir: str | Path, which: str = "best") -> Predictor:
     """A trained model by bundled name (`"gacnn"`, `"cnn"`: `BUNDLED`) or from a run directory.
 
     A name is looked up among the weights shipped in the package (`bundled_models()`) unless a
-    directory of that name exists here. A run directory (or its `checkpoints/` folder) is restored
+    directory of that name exists here; a folder in their format (`bundle_model`'s
+    weights.npz, model_config.json, meta.json) loads the same way. A run directory (or its `checkpoints/` folder) is restored
     from its Orbax checkpoint; which: "best" (lowest validation MSE; falls back to "latest", with a
     warning, when the run never validated) or "latest". Raises `CheckpointError` with a one-line
     reason when the name is unknown, or the directory, its configs or the checkpoint are missing,
@@ -396,6 +397,8 @@ def load_model(name_or_dir: str | Path, which: str = "best") -> Predictor:
         raise ValueError(f"which must be 'best' or 'latest', got {which!r}")
     if isinstance(name_or_dir, str) and name_or_dir in BUNDLED and not Path(name_or_dir).exists():
         return _load_bundled(name_or_dir)
+    if (Path(name_or_dir) / _WEIGHTS_FILE).is_file():  # a folder in the bundled format
+        return _load_bundled(Path(name_or_dir).name, Path(name_or_dir))
     root = checkpoint_root(name_or_dir)
     if not root.is_dir() and isinstance(name_or_dir, str) and "/" not in name_or_dir:
         raise CheckpointError(
