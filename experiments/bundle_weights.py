@@ -2,9 +2,9 @@
 
     python experiments/bundle_weights.py RUN_DIR [--report REPORT_DIR] [--dest DIR]
 
-RUN_DIR is a `vacgrasp train` output with `gacnn/` and `cnn/` (experiments/train_ycb_bench.toml);
+RUN_DIR is a `vacgrasp train` output with `gacnn/` and `cnn/` (experiments/train_clutter.toml);
 each network's best checkpoint is written to vacgrasp_jax/weights/<network>/ with its configs, the
-SHA-256 of the training dataset's manifest (which fixes every grasp it holds), its validation
+SHA-256 of the training datasets' manifests (which fix every grasp they hold), its validation
 metrics and, with --report, the held-out figures of `vacgrasp evaluate` (report.json).
 """
 
@@ -37,6 +37,18 @@ def main(argv: list[str] | None = None) -> None:
             "test_objects": config["split"]["test_objects"],
         }
     }
+    mix = experiment["data"].get("mix", [])
+    if mix:  # the folders mixed into every batch (experiment.DataConfig.mix)
+        extra["mix"] = [
+            {
+                "name": Path(folder).name,
+                "fraction": fraction,
+                "manifest_sha256": hashlib.sha256(
+                    (Path(folder) / "manifest.json").read_bytes()
+                ).hexdigest(),
+            }
+            for folder, fraction in zip(mix, experiment["data"]["mix_fractions"])
+        ]
     report = json.loads((args.report / "report.json").read_text()) if args.report else {}
     labels = {"gacnn": "ga-cnn", "cnn": "cnn"}
     for network in BUNDLED:
