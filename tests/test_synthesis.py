@@ -336,6 +336,7 @@ def test_broken_mesh_is_skipped_and_recorded(tmp_path):
 def test_shipped_experiments_load():
     """Every shipped experiment file loads with the loader its command uses."""
     from vacgrasp_jax.grasping.benchmark import load_benchmark_config
+    from vacgrasp_jax.grasping.clutter_data import load_clutter_config
     from vacgrasp_jax.learn.experiment import load_experiment
     from vacgrasp_jax.sim.design import load_design_config
 
@@ -344,6 +345,8 @@ def test_shipped_experiments_load():
             assert load_benchmark_config(path).methods.names
         elif path.name.startswith("design"):
             assert load_design_config(path).steps >= 1
+        elif path.name.startswith("clutter"):
+            assert load_clutter_config(path).objects.train_from
         else:
             cfg = load_experiment(path) if path.name.startswith("train") else load_config(path)
             assert cfg.grasps.count >= 1
