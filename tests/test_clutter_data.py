@@ -149,13 +149,20 @@ def test_synthesis_resumes_to_the_same_bytes(tmp_path):
     assert len(records["q"]) == first["records"]
 
 
-def test_a_clutter_without_a_layout_is_listed_not_fatal(tmp_path):
+def test_a_clutter_without_a_layout_is_listed_not_fatal(tmp_path, monkeypatch):
+    from vacgrasp_jax.grasping import clutter_data
+    from vacgrasp_jax.grasping.scenes import SceneError
+
+    def no_layout(level, seed, *args, **kwargs):  # as make_scene fails after its attempts
+        raise SceneError(f"level {level} seed {seed}: no layout kept the isolated rules")
+
+    monkeypatch.setattr(clutter_data, "make_scene", no_layout)
     config = ClutterDataConfig(
         objects=ObjectsSection(names=("box", "can")),
-        scenes=ScenesSection(levels=(1,), n_clutters=1, n_objects=40, pieces="hull"),
+        scenes=ScenesSection(levels=(1,), n_clutters=2),
     )
     totals = synthesize_clutter(config, tmp_path / "d")
     assert totals["units"] == totals["computed_views"] == 0
     manifest = json.loads((tmp_path / "d" / "manifest.json").read_text())
-    assert list(manifest["skipped"]) == ["level 1 seed 1000"]
+    assert list(manifest["skipped"]) == ["level 1 seed 1000", "level 1 seed 1001"]
     assert "no layout" in manifest["skipped"]["level 1 seed 1000"]

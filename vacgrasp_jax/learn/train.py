@@ -322,6 +322,7 @@ def _optimizer_key(cfg: TrainConfig) -> TrainConfig:
         log_every=1,
         tensorboard=False,
         min_q=0.0,
+        init="",
     )
 
 
