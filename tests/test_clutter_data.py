@@ -118,7 +118,7 @@ def test_the_held_out_objects_stay_unseen(tmp_path):
     assert list(training_library(config)) == ["bowl", "box"]
 
 
-@pytest.mark.slow  # ~3 min: real scenes settled by MuJoCo, the quality kernel for each mesh bucket
+@pytest.mark.slow  # ~40 s: real scenes settled by MuJoCo, the quality kernel for each mesh bucket
 def test_synthesis_resumes_to_the_same_bytes(tmp_path):
     config = ClutterDataConfig(
         objects=ObjectsSection(names=("box", "can", "bowl")),
@@ -137,14 +137,12 @@ def test_synthesis_resumes_to_the_same_bytes(tmp_path):
         partial,
     )
     for unit in manifest["units"][2:]:
-        (partial / "shards" / unit["file"]).unlink()
+        (partial / unit["file"]).unlink()
     with pytest.warns(DatasetWarning, match="missing|checksum|match"):
         resumed = synthesize_clutter(config, partial)
     assert resumed["computed_views"] == 2
     for unit in manifest["units"]:
-        assert (partial / "shards" / unit["file"]).read_bytes() == (
-            tmp_path / "a" / "shards" / unit["file"]
-        ).read_bytes()
+        assert (partial / unit["file"]).read_bytes() == (tmp_path / "a" / unit["file"]).read_bytes()
     records = next(open_dataset(tmp_path / "a", split="train").iter_batches(64, min_q=None))
     assert len(records["q"]) == first["records"]
 
