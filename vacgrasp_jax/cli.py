@@ -596,7 +596,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     out = _writable_dir(Path(args.out), "run folder")
     try:
         results = run_experiment(experiment, out, resume=not args.restart, progress=_progress)
-    except (CheckpointError, DatasetError, MeshError) as error:
+    except (CheckpointError, ConfigError, DatasetError, MeshError) as error:
         raise CliError(str(error)) from None
     summary = {
         name: {

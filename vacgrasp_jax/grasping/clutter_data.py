@@ -213,7 +213,21 @@ def view_records(
     n_faces: int = 0,
     world: JudgeWorld | None = None,
 ) -> dict[str, np.ndarray]:
-    """The labelled candidates of one view of `scene` as dataset records (see the module doc)."""
+    """The labelled candidates of one view of `scene` as dataset records (see the module doc).
+
+    Args:
+      scene, library: the clutter as it is now and its meshes by name.
+      view: the static camera (its noise σ included).
+      mode: "se3" or "se2" candidates; n_candidates: how many `plan_grasps` draws.
+      seeds: (depth noise, candidate draw) seeds.
+      object_ids: name -> the dataset's object id.
+      seed: stored in every record's `seed` field (`synthesize_clutter`: the unit id, from which,
+        with the config, the view's seeds derive: `_seeds`).
+      judge: the judge whose oracle labels; world: its world of `scene`, if already built.
+    Returns:
+      `dataset.SCHEMA` records, one per valid candidate in draw order (none when the view has no
+      object pixel).
+    """
     seen = observe_scene(scene, library, view, seeds[0], n_faces)
     records = empty_records(0)
     if not seen.mask.any():

@@ -33,7 +33,13 @@ from typing import Literal
 
 import numpy as np
 
-from vacgrasp_jax.data.config import SynthesisConfig, _require, config_to_dict, load_config
+from vacgrasp_jax.data.config import (
+    ConfigError,
+    SynthesisConfig,
+    _require,
+    config_to_dict,
+    load_config,
+)
 from vacgrasp_jax.data.dataset import open_dataset
 from vacgrasp_jax.data.synthesis import Synthesizer, Unit, load_objects, split_objects, unit_seed
 from vacgrasp_jax.learn.train import TrainConfig, TrainResult, train
@@ -257,7 +263,7 @@ class _MixedStream:
         batch = experiment.train.resolved().batch_size
         sizes = [round(f * batch) for f in data.mix_fractions]
         if sum(sizes) >= batch or min(sizes) < 1:
-            raise ValueError(
+            raise ConfigError(
                 f"data.mix_fractions {list(data.mix_fractions)} of a batch of {batch}: "
                 f"every folder needs a row and source at least one (got {sizes})"
             )
