@@ -386,9 +386,9 @@ def load_model(name_or_dir: str | Path, which: str = "best") -> Predictor:
     """A trained model by bundled name (`"gacnn"`, `"cnn"`: `BUNDLED`) or from a run directory.
 
     A name is looked up among the weights shipped in the package (`bundled_models()`) unless a
-    directory of that name exists here; a folder in their format (`bundle_model`'s
-    weights.npz, model_config.json, meta.json) loads the same way. A run directory (or its `checkpoints/` folder) is restored
-    from its Orbax checkpoint; which: "best" (lowest validation MSE; falls back to "latest", with a
+    directory of that name exists here; a folder in their format (`bundle_model`'s weights.npz,
+    model_config.json, meta.json) loads the same way. A run directory (or its `checkpoints/`
+    folder) is restored from its Orbax checkpoint; which: "best" (lowest validation MSE; falls back to "latest", with a
     warning, when the run never validated) or "latest". Raises `CheckpointError` with a one-line
     reason when the name is unknown, or the directory, its configs or the checkpoint are missing,
     truncated or do not fit the saved model config.

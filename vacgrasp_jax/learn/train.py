@@ -498,7 +498,8 @@ def train(
       model_cfg: the architecture; None uses `model_config(train_cfg.preset)`.
       train_cfg: the run (`TrainConfig`), resolved against its recipe.
       train_batches: `make_batches(start_step) -> iterator` of (patches (B, 3, 24, 24), q (B,))
-        batches, the first being the one for step `start_step` (0 for a fresh run, the checkpoint's
+        batches (or (patches, q, keep) with keep (B,) bool, the rows to train on, in place of
+        q > min_q: `experiment.DataConfig.mix`), the first being the one for step `start_step` (0 for a fresh run, the checkpoint's
         step when resuming): the data source owns the order, so a resumed run sees the same data.
         A plain iterable is accepted too; on resume its first `start_step` batches are skipped.
         Batches of fewer than `batch_size` rows are padded; more is an error.
