@@ -116,6 +116,23 @@ class ScenesSection:
     scale: tuple[float, float] = (0.8, 1.2)
     pieces: Literal["coacd", "hull"] = "coacd"
 
+    def check(self) -> None:
+        """Raise `ConfigError` (key `scenes.…`) for levels outside 1–9 or counts below 1."""
+        bad_levels = [lv for lv in self.levels if lv not in LEVELS]
+        if bad_levels or not self.levels:
+            raise ConfigError(f"scenes.levels: must be among 1–9, got {list(self.levels)}")
+        for key, value in (("n_clutters", self.n_clutters), ("n_objects", self.n_objects)):
+            if value < 1:
+                raise ConfigError(f"scenes.{key}: must be >= 1, got {value}")
+
+    def scene_config(self) -> SceneConfig:
+        return SceneConfig(
+            n_objects=self.n_objects,
+            n_clutters=self.n_clutters,
+            scale=tuple(self.scale),
+            pieces=self.pieces,
+        )
+
 
 @dataclasses.dataclass(frozen=True)
 class MethodsSection:
@@ -186,12 +203,8 @@ class BenchmarkConfig:
             raise ConfigError(f"methods.names: unknown {bad} (known: {', '.join(METHODS)})")
         if len(set(self.methods.names)) != len(self.methods.names):
             raise ConfigError("methods.names: a method is listed twice")
-        bad_levels = [lv for lv in self.scenes.levels if lv not in LEVELS]
-        if bad_levels or not self.scenes.levels:
-            raise ConfigError(f"scenes.levels: must be among 1–9, got {list(self.scenes.levels)}")
+        self.scenes.check()
         for key, value in (
-            ("scenes.n_clutters", self.scenes.n_clutters),
-            ("scenes.n_objects", self.scenes.n_objects),
             ("methods.n_candidates", self.methods.n_candidates),
             ("rounds.max_consecutive_failures", self.rounds.max_consecutive_failures),
         ):
@@ -209,10 +222,7 @@ class BenchmarkConfig:
                 raise ConfigError(f"{key}: must be >= 0, got {value}")
 
     def scene_config(self) -> SceneConfig:
-        s = self.scenes
-        return SceneConfig(
-            n_objects=s.n_objects, n_clutters=s.n_clutters, scale=tuple(s.scale), pieces=s.pieces
-        )
+        return self.scenes.scene_config()
 
     def judge_config(self) -> JudgeConfig:
         j = self.judge

@@ -43,11 +43,11 @@ import numpy as np
 
 from vacgrasp_jax.data.config import ConfigError, config_to_dict, load_config
 from vacgrasp_jax.data.dataset import DatasetWriter, empty_records
+from vacgrasp_jax.grasping import benchmark
 from vacgrasp_jax.grasping.judge import JudgeConfig, JudgeWorld
 from vacgrasp_jax.grasping.observe import ViewConfig, object_pose, observe_scene, scene_faces
 from vacgrasp_jax.grasping.planning import plan_grasps
 from vacgrasp_jax.grasping.scenes import (
-    LEVELS,
     Scene,
     SceneConfig,
     SceneError,
@@ -79,16 +79,12 @@ class ObjectsSection:
 
 
 @dataclasses.dataclass(frozen=True)
-class ScenesSection:
-    """[scenes]: the clutters (see `scenes.SceneConfig`); clutter k of a level has seed
-    first_seed + k (the benchmark's start at 0)."""
+class ScenesSection(benchmark.ScenesSection):
+    """[scenes]: the benchmark's scene section (`benchmark.ScenesSection`), with its own defaults:
+    clutter k of a level has seed first_seed + k, from 1000 (the benchmark's start at 0)."""
 
-    levels: tuple[int, ...] = LEVELS
     n_clutters: int = 4
-    n_objects: int = 10
     first_seed: int = 1000
-    scale: tuple[float, float] = (0.8, 1.2)
-    pieces: Literal["coacd", "hull"] = "coacd"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,12 +116,8 @@ class ClutterDataConfig:
     views: ViewsSection = ViewsSection()
 
     def __post_init__(self):
-        bad = [lv for lv in self.scenes.levels if lv not in LEVELS]
-        if bad or not self.scenes.levels:
-            raise ConfigError(f"scenes.levels: must be among 1–9, got {list(self.scenes.levels)}")
+        self.scenes.check()
         for key, value in (
-            ("scenes.n_clutters", self.scenes.n_clutters),
-            ("scenes.n_objects", self.scenes.n_objects),
             ("views.per_scene", self.views.per_scene),
             ("views.n_candidates", self.views.n_candidates),
         ):
@@ -156,10 +148,7 @@ class ClutterDataConfig:
         return self.views.modes[view % len(self.views.modes)]
 
     def scene_config(self) -> SceneConfig:
-        s = self.scenes
-        return SceneConfig(
-            n_objects=s.n_objects, n_clutters=s.n_clutters, scale=tuple(s.scale), pieces=s.pieces
-        )
+        return self.scenes.scene_config()
 
 
 def load_clutter_config(path, overrides: Sequence[str] = ()) -> ClutterDataConfig:
