@@ -164,6 +164,24 @@ def _writable_dir(path: Path, what: str) -> Path:
         raise CliError(f"{what} {error}") from None
 
 
+def _config(loader, args: argparse.Namespace):
+    """`loader(args.config, args.set)`, its errors as one line."""
+    from vacgrasp_jax.data.config import ConfigError
+
+    try:
+        return loader(args.config, args.set)
+    except (ConfigError, OSError) as error:
+        raise CliError(str(error)) from None
+
+
+def _output_folder(path: str) -> Path:
+    """`--out` of a command that resumes into its folder: a folder, or nothing there yet."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"{out}: output is not a folder")
+    return out
+
+
 def _writable_file(path: Path, what: str) -> Path:
     if path.is_dir():
         raise CliError(f"{what} {path}: is a folder")
@@ -513,18 +531,13 @@ def _dataclass_dict(value) -> dict[str, Any]:
 
 
 def _cmd_synthesize(args: argparse.Namespace) -> int:
-    from vacgrasp_jax.data.config import ConfigError, load_config
+    from vacgrasp_jax.data.config import load_config
     from vacgrasp_jax.data.dataset import DatasetError
     from vacgrasp_jax.data.synthesis import synthesize
     from vacgrasp_jax.world.meshes import MeshError
 
-    try:
-        config = load_config(args.config, args.set)
-    except (ConfigError, OSError) as error:
-        raise CliError(str(error)) from None
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise CliError(f"{out}: output is not a folder")
+    config = _config(load_config, args)
+    out = _output_folder(args.out)
     try:
         # Announces the size on disk, then the projected time; refuses a run its disk cannot hold.
         totals = synthesize(
@@ -558,13 +571,8 @@ def _cmd_synthesize_clutter(args: argparse.Namespace) -> int:
     from vacgrasp_jax.grasping.physics import PhysicsError
     from vacgrasp_jax.grasping.scenes import SceneError
 
-    try:
-        config = load_clutter_config(args.config, args.set)
-    except (ConfigError, OSError) as error:
-        raise CliError(str(error)) from None
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise CliError(f"{out}: output is not a folder")
+    config = _config(load_clutter_config, args)
+    out = _output_folder(args.out)
     try:
         totals = synthesize_clutter(config, out, progress=None if args.quiet else _progress)
     except (DatasetError, SceneError, PhysicsError, ConfigError) as error:
@@ -589,10 +597,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from vacgrasp_jax.learn.experiment import load_experiment, run_experiment
     from vacgrasp_jax.world.meshes import MeshError
 
-    try:
-        experiment = load_experiment(args.config, args.set)
-    except (ConfigError, OSError) as error:
-        raise CliError(str(error)) from None
+    experiment = _config(load_experiment, args)
     out = _writable_dir(Path(args.out), "run folder")
     try:
         results = run_experiment(experiment, out, resume=not args.restart, progress=_progress)
@@ -813,7 +818,6 @@ PLAN_FRAME = (
 
 
 def _cmd_benchmark(args: argparse.Namespace) -> int:
-    from vacgrasp_jax.data.config import ConfigError
     from vacgrasp_jax.grasping.benchmark import (
         BenchmarkError,
         load_benchmark_config,
@@ -823,13 +827,8 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     from vacgrasp_jax.grasping.scenes import SceneError
     from vacgrasp_jax.learn.checkpoint import CheckpointError
 
-    try:
-        config = load_benchmark_config(args.config, args.set)
-    except (ConfigError, OSError) as error:
-        raise CliError(str(error)) from None
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise CliError(f"{out}: output is not a folder")
+    config = _config(load_benchmark_config, args)
+    out = _output_folder(args.out)
     bars = []
 
     def bar(done: int, total: int):
