@@ -256,7 +256,7 @@ class _DatasetStream:
 
 class _MixedStream:
     """Every batch shares its rows between `source` and the `mix` folders (`DataConfig.mix`), each
-    row weighted by its own folder's cut: (patches, q, keep) batches."""
+    folder's rows cut by its own q cut: (patches, q, keep) batches."""
 
     def __init__(self, experiment: TrainExperiment):
         data = experiment.data
@@ -275,11 +275,12 @@ class _MixedStream:
         ]
 
     def make_batches(self, start_step: int) -> Iterator[tuple[np.ndarray, ...]]:
+        # Each folder's reader already kept only its rows above its own cut, so every row trains
+        # (the mask stands in for the trainer's one cut, which would drop a folder's zeros).
         for parts in zip(*(s.make_batches(start_step) for s in self.streams)):
             patches = np.concatenate([p for p, _ in parts])
             q = np.concatenate([q for _, q in parts])
-            keep = np.concatenate([q > s.min_q for s, (_, q) in zip(self.streams, parts)])
-            yield patches, q, keep
+            yield patches, q, np.ones(len(q), bool)
 
     def validation(self) -> list[tuple[np.ndarray, np.ndarray]]:
         return self.primary.validation()
