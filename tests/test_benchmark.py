@@ -151,6 +151,8 @@ def test_bad_configs_are_refused_in_one_line():
         dataclasses.replace(CONFIG, scenes=ScenesSection(levels=(0, 10)))
     with pytest.raises(ConfigError, match="max_tilt_deg"):
         dataclasses.replace(CONFIG, methods=MethodsSection(max_tilt_deg=0.0))
+    with pytest.raises(ConfigError, match="clearance_mm"):
+        dataclasses.replace(CONFIG, methods=MethodsSection(clearance_mm=-1.0))
     with pytest.raises(ConfigError, match="pre_grasp"):
         dataclasses.replace(CONFIG, judge=JudgeSection(pre_grasp=-0.1))
 

@@ -61,3 +61,16 @@ def test_tilt_and_table_and_the_cushion_band():
     # A longer pre-grasp path reaches further back, not sideways: still free.
     longer = CollisionConfig(judge=JudgeConfig(pre_grasp=0.2))
     assert CollisionFilter.from_view(view, longer).free(GRASP[None], DOWN[None])[0]
+
+
+def test_the_clearance_pads_the_body():
+    """The body reaches x = 6 cm; a neighbour whose near face is at x = 6.3 cm clears it by 3 mm:
+    free unpadded, rejected by the default 5 mm clearance (a sparse cloud on an oblique wall lets a
+    body that grazes it by a few mm through), free again 1 cm away."""
+    graze = CollisionFilter.from_view(_view(0.088))
+    unpadded = CollisionFilter(graze.points, CollisionConfig(clearance=0.0))
+    assert unpadded.free(GRASP[None], DOWN[None])[0]
+    assert graze.reasons(GRASP[None], DOWN[None])[0] == "cloud"
+    assert CollisionFilter.from_view(_view(0.098)).free(GRASP[None], DOWN[None])[0]
+    with pytest.raises(ValueError, match="clearance"):
+        CollisionConfig(clearance=-0.001)

@@ -145,6 +145,7 @@ class MethodsSection:
       collision_filter: every method ranks only candidates its gripper reaches without collision
         with the observed cloud and the table (`grasping.collision`).
       max_tilt_deg: [deg] the filter's largest approach angle from straight down.
+      clearance_mm: [mm] the filter checks the gripper's body this much wider than it is.
     """
 
     names: tuple[str, ...] = METHODS
@@ -153,6 +154,7 @@ class MethodsSection:
     n_candidates: int = 512
     collision_filter: bool = True
     max_tilt_deg: float = 45.0
+    clearance_mm: float = 5.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -215,6 +217,7 @@ class BenchmarkConfig:
                 f"methods.max_tilt_deg: must be in (0, 180], got {self.methods.max_tilt_deg}"
             )
         for key, value in (
+            ("methods.clearance_mm", self.methods.clearance_mm),
             ("judge.pre_grasp", self.judge.pre_grasp),
             ("judge.min_pressure", self.judge.min_pressure),
         ):
@@ -234,7 +237,8 @@ class BenchmarkConfig:
         if not self.methods.collision_filter:
             return None
         tilt = math.radians(self.methods.max_tilt_deg)
-        return CollisionConfig(judge=self.judge_config(), max_tilt=tilt)
+        clearance = self.methods.clearance_mm / 1000.0
+        return CollisionConfig(judge=self.judge_config(), max_tilt=tilt, clearance=clearance)
 
     def view_config(self) -> ViewConfig:
         base = ViewConfig()

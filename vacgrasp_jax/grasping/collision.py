@@ -6,10 +6,11 @@ approach a into the surface, world frame) is free when
 
   1. its approach lies within `max_tilt` (45°) of straight down (world −z): an arm reaches an
      object on a table from above;
-  2. no observed point lies in the gripper's swept body: within `body_radius` of the approach
-     line, from H before the pad's plane (the cushion's band: it yields to what lies there, as the
-     judge allows) back to the back of the body at the pre-grasp pose (`approach_from`). It takes
-     `min_points` such points to make a collision, so a stray return does not;
+  2. no observed point lies in the gripper's swept body, padded by `clearance`: within
+     `body_radius` + `clearance` of the approach line, from H before the pad's plane (the
+     cushion's band: it yields to what lies there, as the judge allows) back to the back of the
+     body at the pre-grasp pose (`approach_from`). It takes `min_points` such points to make a
+     collision, so a stray return does not;
   3. the swept body stays above the table plane z = 0 (under the objects the table is not seen,
      but it is known: the view's object mask rests on the same plane).
 
@@ -41,11 +42,16 @@ class CollisionConfig:
     Attributes:
       judge: the judge's gripper and pre-grasp distance: the volume checked.
       max_tilt: [rad] largest angle between an approach and straight down.
+      clearance: [m] the body is checked this much wider than it is, as planners pad a
+        gripper's volume: the cloud is sparse on surfaces the camera sees obliquely (a mug's
+        inner wall below its two-pixel rim), so a body that grazes one by a few mm finds too few
+        points in it. The cushion's band is not widened.
       min_points: observed points inside the swept body that make a collision.
     """
 
     judge: JudgeConfig = JudgeConfig()
     max_tilt: float = math.radians(45.0)
+    clearance: float = 0.005
     min_points: int = 3
 
     def __post_init__(self):
@@ -53,6 +59,8 @@ class CollisionConfig:
             raise ValueError(f"CollisionConfig: max_tilt must be in (0, π], got {self.max_tilt}")
         if self.min_points < 1:
             raise ValueError(f"CollisionConfig: min_points must be >= 1, got {self.min_points}")
+        if not self.clearance >= 0.0:
+            raise ValueError(f"CollisionConfig: clearance must be >= 0, got {self.clearance}")
 
 
 class CollisionFilter:
@@ -79,7 +87,8 @@ class CollisionFilter:
         approaches = np.asarray(approaches, np.float64).reshape(-1, 3)
         approaches = approaches / np.linalg.norm(approaches, axis=1, keepdims=True)
         judge = self.config.judge
-        radius, near, far = judge.body_radius, judge.gripper.band_height, judge.approach_from
+        radius = judge.body_radius + self.config.clearance
+        near, far = judge.gripper.band_height, judge.approach_from
         out = np.full(len(contacts), "", dtype=object)
         out[-approaches[:, 2] < math.cos(self.config.max_tilt)] = "tilt"
 
