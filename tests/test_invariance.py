@@ -414,7 +414,7 @@ def _arrays(mesh):
 
 
 # Measured with `benchmarks/bench_convergence.py` (same grasps): 95th percentiles of |Δq|
-# 0.0004–0.0074 on the eight (README).
+# 0.0004–0.0074 on the eight (docs/simulator.md).
 @pytest.mark.slow  # ~3 min: two profile steps on eight 3k-face scans
 def test_quality_converges_on_the_ycb_fixture_scans(ycb_fixture_dir):
     """96 random grasps within 20° of the normal per fixture mesh, the default 1 mm profile against

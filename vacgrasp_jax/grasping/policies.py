@@ -24,7 +24,7 @@ meshes). All of them draw their candidates, approaches and patches through `plan
       builder (`grasping.refine.refine_plan`: 10 steps, the approach within 15° of the start's,
       no mesh) and ranked again. From SE(2) starts the ascent tilts the top-down approach and
       raises the simulator's q; from SE(3) starts, already along the estimated normal, it does
-      not (README, "Through the network").
+      not (docs/refinement.md, "Through the network").
 
 Candidates come from the view's object mask (points observed above the table); `n_candidates`
 is configurable and every result records how many were real (`n_candidates` of the result).

@@ -14,7 +14,7 @@ soft binning's (each point splatted onto the four nearest cell centres, cells bl
 fill value as they empty): a straight-through estimator. `tests/test_refine_network.py` checks
 the surrogate, and q̂ of a float64 network on it, against central differences;
 `benchmarks/bench_refine_network.py` measures whether its steps climb the simulator's q on the
-true meshes, beside random moves of the same size (README, "Through the network"). From
+true meshes, beside random moves of the same size (docs/refinement.md, "Through the network"). From
 top-down (SE(2)) starts they do: the approach turns the way q rises, and ten steps raise q by
 ~0.1 on average, 69 % of grasps up, where random turns lose. From SE(3) starts, whose approach is
 already the cloud's normal, every turn loses q, the network's less than random ones; lateral
