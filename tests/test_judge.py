@@ -237,3 +237,18 @@ def test_what_no_grasp_of_the_pad_holds_is_beyond_the_gripper():
     assert world(die).holdable(0, n) and world(box_top).holdable(0, n)
     assert not world(die, config=literal).holdable(0, n)
     assert world(box_top, config=literal).holdable(0, n)
+
+
+def test_the_oracle_knows_the_weights_torque_about_the_contact():
+    """A 40 cm plank of 1 kg: held at its centre, its weight has no torque about the contact; at
+    15 cm from it the torque (1.5 N m) is three times the seal's T_max (39 N · 12.5 mm): the
+    oracle scores it 0 ("no seal"), and the judge's lift peels it off (dropped)."""
+    plank = world(box((0.4, 0.1, 0.05)))
+    points = [[0.0, 0.0, 0.05], [0.15, 0.0, 0.05]]
+    torque = plank.gravity_torque(0, np.array(points))
+    assert torque[0] == pytest.approx(0.0, abs=1e-6)
+    assert torque[1] == pytest.approx(0.15 * plank.weight(0), rel=1e-6)
+    assert torque[1] > 2 * CONFIG.full_force * CONFIG.torque_arm
+    scores = oracle_quality(plank, points, [DOWN, DOWN])
+    assert scores.reason == ("ok", "no seal") and scores.q[0] > 0.9 and scores.q[1] == 0.0
+    assert judge_grasp(plank, points[1], DOWN).reason == "dropped"

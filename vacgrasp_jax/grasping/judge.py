@@ -281,7 +281,7 @@ class OracleScores:
     Attributes:
       target: (N,) int target index, −1 where missed.
       q: (N,) grasp quality on the true target mesh; 0 where missed, collision or no seal (or
-        a seal weaker than the target's weight).
+        a seal weaker than the target's weight or than its torque about the contact).
       quality: (N,) the raw q of the pad on the target (0 where missed or collision).
       pressure: (N,) its p.
       reason: (N,) "ok", "missed", "collision" or "no seal".
@@ -519,6 +519,13 @@ class JudgeWorld:
         body = self.bodies[index]
         return self.config.physics.density * body.shape.volume * body.scale**3 * GRAVITY
 
+    def gravity_torque(self, index: int, contacts: np.ndarray) -> np.ndarray:
+        """(N,) [N m] the torque of object `index`'s weight about each contact point (N, 3): what
+        the seal must resist, at rest, to hold it there."""
+        com = self.poses[index] @ np.append(self.bodies[index].shape.center_of_mass, 1.0)
+        arm = com[:3] - np.asarray(contacts, np.float64).reshape(-1, 3)
+        return np.linalg.norm(np.cross(arm, [0.0, 0.0, -self.weight(index)]), axis=1)
+
     # -- stage 4 ---------------------------------------------------------------------------------
 
     def _simulation(self) -> _Simulation:
@@ -633,8 +640,13 @@ class JudgeWorld:
             seals, force_limits = self.config.seal(result)
             radii = self.config.seal_radius(result)
             occluded = [bool(geometries[i].occluded_within(r)) for i, r in zip(rows, radii)]
-            # The oracle knows the target's weight: a seal too weak to hold it is none.
-            seals &= ~np.array(occluded) & (force_limits >= self.weight(int(k)))
+            # The oracle knows the target's mass and centre of mass: a seal too weak to hold its
+            # weight, or its torque about the contact (T_max = F_max · torque_arm), is none.
+            torque_limits = force_limits * self.config.torque_arm
+            held = (force_limits >= self.weight(int(k))) & (
+                self.gravity_torque(int(k), contacts[rows]) <= torque_limits
+            )
+            seals &= ~np.array(occluded) & held
             quality[rows] = result["q"]
             pressure[rows] = result["pressure"]
             q[rows] = np.where(seals, result["q"], 0.0)
@@ -802,7 +814,8 @@ def oracle_quality(world: JudgeWorld, points, approaches) -> OracleScores:
 
     Per candidate: its target (stage 1) and q of the pad on the target mesh alone, 0 where missed,
     where the gripper's body collides (stage 2), where the pad does not seal (stage 3) or where
-    its seal's force F_max is below the target's weight. No lift.
+    its seal's force F_max is below the target's weight, or its torque limit T_max below the
+    weight's torque about the contact (at rest). No lift.
     Qualities are batched through `grasp_quality` per target object.
 
     Args:
