@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vacgrasp_jax import cli
-from vacgrasp_jax.cli import main
+from vacgrasp_jax.cli import COMMANDS, main
+from vacgrasp_jax.cli import quality as quality_commands
 from vacgrasp_jax.world.objects import OBJECT_NAMES, make_object
 from vacgrasp_jax.world.sampling import sample_surface_grasps
 
@@ -178,16 +178,38 @@ def test_runtime_failure_and_interrupt(capsys, monkeypatch, raised, code):
     def fail(args):
         raise raised
 
-    monkeypatch.setattr(cli, "_cmd_objects", fail)
+    monkeypatch.setattr(quality_commands, "_cmd_objects", fail)
     result, _, err = run(capsys, "objects")
     assert result == code
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("vacgrasp: error: ") and "Traceback" not in err
 
 
-def test_help_exits_zero(capsys):
+def test_help_lists_every_command_and_each_has_its_own(capsys):
     code, out, _ = run(capsys, "--help")
-    assert code == 0 and "demo" in out
+    assert code == 0
+    for name in COMMANDS:
+        assert f"  {name} " in out, name
+    code, out, _ = run(capsys, "benchmark", "--help")
+    assert code == 0 and "--config" in out and "--set" in out and "--backend" in out
+    code, _, err = run(capsys, "no-such-command")
+    assert code == 2 and err.startswith("vacgrasp: error: ") and "no-such-command" in err
+
+
+def test_a_command_imports_only_its_own_module():
+    """`vacgrasp objects --help` loads the quality commands' module, not the other commands'."""
+    probe = (
+        "import sys; from vacgrasp_jax.cli import main; main(['objects', '--help']); "
+        "print(sorted(m for m in sys.modules if m.startswith('vacgrasp_jax.cli.')))"
+    )
+    out = (
+        subprocess.run(
+            [sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd=REPO
+        )
+        .stdout.strip()
+        .splitlines()[-1]
+    )
+    assert out == "['vacgrasp_jax.cli._common', 'vacgrasp_jax.cli.quality']", out
 
 
 # --- pictures and the demo -------------------------------------------------------------------------

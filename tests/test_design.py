@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from vacgrasp_jax import Gripper, Settings, grasp_quality, make_object, mesh_from_arrays
-from vacgrasp_jax.sim.design import DesignConfig, load_design_config
+from vacgrasp_jax.data.design_study import DesignConfig, load_design_config
 from vacgrasp_jax.sim.pad import pad_layout, profile_radii, profile_spacing, ring_arcs
 from vacgrasp_jax.sim.quality import batch_quality
 from vacgrasp_jax.types import GripperDesign, GripperParams
@@ -38,12 +38,37 @@ def test_design_bad_values(tmp_path):
         GripperDesign(GripperParams.of(Gripper()).replace(pad_radius=jnp.asarray(0.01)))
     bad = tmp_path / "bad.toml"
     bad.write_text("objects = 3\nnot_a_key = 1\n")
-    with pytest.raises(ValueError, match="unknown keys"):
+    with pytest.raises(ValueError, match="not_a_key"):
         load_design_config(bad)
     with pytest.raises(ValueError, match="not found"):
         load_design_config(tmp_path / "missing.toml")
     with pytest.raises(ValueError, match="admit no gripper"):
         DesignConfig(grid_vacuum_radius=(0.03, 0.01))
+    with pytest.raises(ValueError, match="grid_pad_radius"):
+        load_design_config(_toml(tmp_path, "grid_pad_radius = [0.01]\n"))
+
+
+def _toml(folder, text):
+    path = folder / "design.toml"
+    path.write_text(text)
+    return path
+
+
+def test_design_config_takes_overrides_and_its_mesh_folder_from_the_file(tmp_path):
+    (tmp_path / "meshes").mkdir()
+    path = _toml(tmp_path, 'meshes = "meshes"\nsteps = 5\n')
+    config = load_design_config(path, ["steps=3", "grid_points=2"])
+    assert (config.steps, config.grid_points) == (3, 2)
+    assert config.meshes == str((tmp_path / "meshes").resolve())
+
+
+def test_the_design_study_old_import_path_warns():
+    from vacgrasp_jax.sim import design
+
+    with pytest.warns(DeprecationWarning, match="data.design_study"):
+        assert design.load_design_config is load_design_config
+    with pytest.raises(AttributeError):
+        design.not_a_name  # noqa: B018
 
 
 @pytest.mark.slow

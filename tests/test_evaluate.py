@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import small_model
 
 from vacgrasp_jax.data.config import config_from_dict
 from vacgrasp_jax.data.dataset import open_dataset
@@ -19,7 +20,6 @@ from vacgrasp_jax.learn.evaluate import (
     regression_metrics,
     resynthesize,
 )
-from vacgrasp_jax.learn.models import model_config
 from vacgrasp_jax.learn.train import TrainConfig, train
 
 # Two objects of one mesh size bucket (one compile of each synthesis program); a small camera.
@@ -38,7 +38,7 @@ DATA = {
     },
 }
 # The train step of test_train (same model and optimiser: one compile when both run in a session).
-MODEL = model_config("tiny", widths=(8, 16), blocks=(1, 1), strides=(1, 2))
+MODEL = small_model()
 BATCH, STEPS = 16, 20
 TRAIN = TrainConfig(
     preset="tiny",

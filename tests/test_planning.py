@@ -17,13 +17,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
+from helpers import small_model
 from PIL import Image
 
 from vacgrasp_jax.cli import main
 from vacgrasp_jax.grasping import planning
 from vacgrasp_jax.grasping.planning import DepthImageError, plan_grasps, read_depth_image
 from vacgrasp_jax.learn.checkpoint import RunCheckpoints, load_model
-from vacgrasp_jax.learn.models import create_model, model_config
+from vacgrasp_jax.learn.models import create_model
 from vacgrasp_jax.learn.train import TrainConfig
 from vacgrasp_jax.types import Gripper
 from vacgrasp_jax.world.camera import (
@@ -45,7 +46,7 @@ INTRINSICS = (CAMERA.fx, CAMERA.fy, CAMERA.cx, CAMERA.cy)
 N = 64
 R_G = Gripper().pad_radius
 # The model of test_train / test_evaluate (the `tiny` preset cut to two stages).
-MODEL = model_config("tiny", widths=(8, 16), blocks=(1, 1), strides=(1, 2))
+MODEL = small_model()
 # The box (5 × 10 × 15 cm, upright) turned onto its side: x' = z − 7.5 cm, z' = 2.5 cm − x.
 BOX_POSE = np.array(
     [[0.0, 0.0, 1.0, -0.075], [0.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.025], [0, 0, 0, 1.0]]

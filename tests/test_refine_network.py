@@ -9,12 +9,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import small_model
 
 from vacgrasp_jax.geometry import frame_from_approach
 from vacgrasp_jax.grasping.planning import DOWN_LOOKING_POSE, plan_grasps
 from vacgrasp_jax.grasping.refine import refine_plan, refine_with_network
 from vacgrasp_jax.learn.checkpoint import Predictor
-from vacgrasp_jax.learn.models import create_model, model_config
+from vacgrasp_jax.learn.models import create_model
 from vacgrasp_jax.types import Gripper
 from vacgrasp_jax.world.camera import Camera
 from vacgrasp_jax.world.patches import patches_from_points, soft_patches_from_points
@@ -40,7 +41,7 @@ def bumpy_depth() -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def predictor() -> Predictor:
-    config = model_config("tiny", widths=(8, 16), blocks=(1, 1), strides=(1, 2))
+    config = small_model()
     return Predictor(config, {}, 0, {}, create_model(config, seed=3))
 
 
@@ -112,7 +113,7 @@ def test_q_hat_gradient_through_the_network_matches_finite_differences(x64):
     """q̂ of a float64 network on the surrogate patches, as a function of the grasp: its
     gradient (what refinement climbs, up to the straight-through values) against central
     differences, in the contact point and the approach."""
-    config = model_config("tiny", widths=(8, 16), blocks=(1, 1), strides=(1, 2), dtype="float64")
+    config = small_model(dtype="float64")
     apply, variables = Predictor(config, {}, 0, {}, create_model(config, seed=3)).functional()
     q_hat = of_the_grasp(lambda soft: apply(variables, soft)[0])
     assert q_hat(CENTER, APPROACH).dtype == jnp.float64

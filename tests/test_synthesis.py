@@ -338,7 +338,7 @@ def test_shipped_experiments_load():
     from vacgrasp_jax.grasping.benchmark import load_benchmark_config
     from vacgrasp_jax.grasping.clutter_data import load_clutter_config
     from vacgrasp_jax.learn.experiment import load_experiment
-    from vacgrasp_jax.sim.design import load_design_config
+    from vacgrasp_jax.data.design_study import load_design_config
 
     for path in sorted((REPO / "experiments").glob("*.toml")):
         if path.name.startswith("benchmark"):

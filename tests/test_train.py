@@ -15,6 +15,7 @@ import jax
 import numpy as np
 import pytest
 from flax import nnx
+from helpers import small_model
 
 from vacgrasp_jax.learn.checkpoint import CheckpointError, load_model
 from vacgrasp_jax.learn.models import model_config
@@ -24,7 +25,7 @@ REPO = Path(__file__).resolve().parents[1]
 N_DATA, BATCH, STEPS = 32, 16, 40
 # Two stages of one block: the loop is model-agnostic, and XLA on 2 CPU cores compiles the train
 # step of the 4-stage `tiny` in 10-25 s against 5-14 s for this one.
-MODEL = model_config("tiny", widths=(8, 16), blocks=(1, 1), strides=(1, 2))
+MODEL = small_model()
 # One optimiser setup for every run here, so the train step compiles once per session.
 CONFIG = TrainConfig(
     preset="tiny",

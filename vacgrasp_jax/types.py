@@ -162,6 +162,13 @@ class GripperDesign:
 
 # List sizes (clusters, crossings, samples) where neither `Settings` nor the mesh's budget give them.
 DEFAULT_LIMITS = (384, 4096, 2048)
+# Faces are stored in the leaf order of a median-split tree over their centres, so consecutive
+# blocks of this many faces are spatially compact clusters: culling tests clusters, then faces.
+CLUSTER_SIZE = 16
+# A patch is PATCH_SIZE × PATCH_SIZE cells (the networks' input, paper IV-G).
+PATCH_SIZE = 24
+# Grasps with q <= Q_MIN are not used for training nor evaluated (paper IV-H).
+Q_MIN = 0.3
 
 
 @struct.dataclass

@@ -56,7 +56,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
-from vacgrasp_jax.types import Gripper, Settings
+from vacgrasp_jax.errors import VacgraspError
+from vacgrasp_jax.types import Q_MIN, Gripper, Settings
 
 __all__ = [
     "CameraConfig",
@@ -77,7 +78,7 @@ T = TypeVar("T")
 _MAX_SEED = 2**63
 
 
-class ConfigError(ValueError):
+class ConfigError(VacgraspError, ValueError):
     """A config that cannot be used; the one-line message names the file or override and the key."""
 
 
@@ -191,7 +192,7 @@ class GraspsConfig:
     unit_size: int = 256
     cone_angle_deg: float = 15.0
     mode: Literal["se3", "se2"] = "se3"
-    q_min: float = 0.3
+    q_min: float = Q_MIN
     store_discarded: bool = True
 
     def __post_init__(self):

@@ -87,6 +87,9 @@ from typing import Any
 
 import numpy as np
 
+from vacgrasp_jax.errors import VacgraspError
+from vacgrasp_jax.types import PATCH_SIZE, Q_MIN
+
 try:  # POSIX only; without it (Windows) the single-writer lock is not enforced.
     import fcntl
 except ImportError:  # pragma: no cover
@@ -123,9 +126,6 @@ MANIFEST_NAME = "manifest.json"
 CONFIG_NAME = "config.json"
 SHARD_DIR = "shards"
 SHARD_SUFFIX = ".npz"
-PATCH_SIZE = 24
-# Grasps with q <= Q_MIN are not used for training (paper IV-H).
-Q_MIN = 0.3
 DEFAULT_SPLITS = ("train", "test")
 DEFAULT_FIELDS = ("patch", "q")
 
@@ -137,7 +137,7 @@ _TMP_SUFFIX = ".tmp"
 _SPLIT_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 
 
-class DatasetError(ValueError):
+class DatasetError(VacgraspError, ValueError):
     """A dataset that cannot be written or read as asked; the message names the folder or shard."""
 
 

@@ -40,6 +40,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from vacgrasp_jax.errors import VacgraspError
+
 __all__ = [
     "Body",
     "CollisionShape",
@@ -60,7 +62,7 @@ SHAPES_DIR_ENV = "VACGRASP_SHAPES_DIR"
 MUJOCO_MIN = (4, 1)
 
 
-class PhysicsError(RuntimeError):
+class PhysicsError(VacgraspError, RuntimeError):
     """A physics step that cannot be done (a mesh CoACD cannot decompose, a model MuJoCo refuses)."""
 
 

@@ -52,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from vacgrasp_jax.errors import VacgraspError
 from vacgrasp_jax.geometry import frame_from_approach, map_chunks, normalize
 from vacgrasp_jax.types import Gripper
 from vacgrasp_jax.world.camera import Camera, depth_to_points
@@ -79,7 +80,7 @@ CONTACT_RADIUS = 0.005
 _CHUNK = 16
 
 
-class DepthImageError(ValueError):
+class DepthImageError(VacgraspError, ValueError):
     """A depth image that cannot be used (missing, wrong format, shape or type, no valid pixel)."""
 
 

@@ -47,6 +47,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from vacgrasp_jax.errors import VacgraspError
 from vacgrasp_jax.grasping.physics import (
     Body,
     CollisionShape,
@@ -96,7 +97,7 @@ _PACK_GAP = (0.002, 0.006)
 _MAX_POINTS = 60_000
 
 
-class SceneError(ValueError):
+class SceneError(VacgraspError, ValueError):
     """A scene that cannot be made or read; the message says why (one line)."""
 
 

@@ -32,6 +32,7 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from vacgrasp_jax.data.dataset import write_json
+from vacgrasp_jax.errors import VacgraspError
 from vacgrasp_jax.learn.models import ModelConfig, abstract_model
 from vacgrasp_jax.world.patches import rotate_patches
 
@@ -40,7 +41,7 @@ MODEL_CONFIG_FILE = "model_config.json"
 TRAIN_CONFIG_FILE = "train_config.json"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(VacgraspError, ValueError):
     """A checkpoint is missing, incomplete, corrupted, or does not fit the model being restored."""
 
 

@@ -73,7 +73,7 @@ from vacgrasp_jax.data.synthesis import (
 from vacgrasp_jax.geometry import frame_from_approach, vertical_ray_heights
 from vacgrasp_jax.learn.checkpoint import Predictor, load_model
 from vacgrasp_jax.learn.models import class_activation_map, count_params
-from vacgrasp_jax.types import Gripper, Mesh
+from vacgrasp_jax.types import Q_MIN, Gripper, Mesh
 from vacgrasp_jax.world.camera import look_at, scene_triangles
 from vacgrasp_jax.world.meshes import pose_mesh
 from vacgrasp_jax.world.observation import observe_grasps
@@ -179,7 +179,7 @@ _GRASP_FIELDS = ("patch", "q", "center", "approach", "roll", "object_id", "objec
 
 
 def load_test_grasps(
-    dataset: Dataset, *, min_q: float = 0.3, max_grasps: int | None = None
+    dataset: Dataset, *, min_q: float = Q_MIN, max_grasps: int | None = None
 ) -> dict[str, np.ndarray]:
     """The evaluation grasps: records of `dataset` (a test split) with q > min_q.
 
@@ -726,7 +726,7 @@ def evaluate_runs(
     map_noise: float = 0.002,
     latency_batches: Sequence[int] = (1, 256, 4096),
     which: str = "best",
-    min_q: float = 0.3,
+    min_q: float = Q_MIN,
     relabel: bool = False,
     seed: int = 0,
     progress: Callable[[str], None] | None = _stderr,

@@ -28,6 +28,7 @@ import numpy as np
 from flax import nnx
 
 from vacgrasp_jax.data.dataset import atomic_write_bytes
+from vacgrasp_jax.errors import VacgraspError
 from vacgrasp_jax.learn.checkpoint import Predictor
 from vacgrasp_jax.learn.models import (
     CBAM,
@@ -58,7 +59,7 @@ MIRRORED_FIELDS = frozenset(
 )
 
 
-class ExportError(ValueError):
+class ExportError(VacgraspError, ValueError):
     """The model cannot be exported, the extra is missing, or the file cannot be written."""
 
 

@@ -40,8 +40,8 @@ import numpy as np
 from flax import nnx
 
 from vacgrasp_jax.data.config import dataclass_from_dict
+from vacgrasp_jax.types import PATCH_SIZE
 
-PATCH_SIZE = 24
 _CHANNEL_INDEX = {"x": 0, "y": 1, "z": 2}
 _DTYPES = {
     "float32": jnp.float32,

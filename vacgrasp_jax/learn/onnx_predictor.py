@@ -31,7 +31,15 @@ PATCH_SHAPE = (3, 24, 24)
 OPTIMIZATION_LEVELS = ("disable", "basic", "extended", "all")
 
 
-class OnnxModelError(ValueError):
+try:  # the file runs without the package too (copied to a robot): then the base is Exception
+    from vacgrasp_jax.errors import VacgraspError
+except ImportError:  # pragma: no cover
+
+    class VacgraspError(Exception):
+        """Stands in for `vacgrasp_jax.errors.VacgraspError`."""
+
+
+class OnnxModelError(VacgraspError, ValueError):
     """The ONNX file is missing, unreadable, or not a network exported by `vacgrasp export`."""
 
 

@@ -55,6 +55,7 @@ from vacgrasp_jax.learn.models import (
     default_preset,
     model_config,
 )
+from vacgrasp_jax.types import Q_MIN
 from vacgrasp_jax.world.patches import rotate_patches
 
 Batch = tuple[Any, Any]  # (patches (B, 3, 24, 24) float32 [m], q (B,) float32)
@@ -125,7 +126,7 @@ class TrainConfig:
     keep_checkpoints: int = 3
     log_every: int = 50
     seed: int = 0
-    min_q: float = 0.3
+    min_q: float = Q_MIN
     init: str = ""
     augment: str = "rot90"
     tensorboard: bool = True

@@ -68,8 +68,7 @@ from vacgrasp_jax.sim.pad import (
     ring_arcs,
     triangle_corners,
 )
-from vacgrasp_jax.types import Gripper, Mesh, PadContact, Settings
-from vacgrasp_jax.world.meshes import CLUSTER_SIZE
+from vacgrasp_jax.types import CLUSTER_SIZE, Gripper, Mesh, PadContact, Settings
 
 # atan on [0, 1] as an odd polynomial (least-squares minimax fit, max error 1.2e-5 rad): spoke lists
 # only need angles to within their margin, and XLA CPU's arctan2 is a scalar library call.

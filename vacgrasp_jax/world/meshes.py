@@ -21,7 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 import trimesh
 
-from vacgrasp_jax.types import Mesh
+from vacgrasp_jax.errors import VacgraspError
+from vacgrasp_jax.types import CLUSTER_SIZE, Mesh
 
 __all__ = [
     "MESH_SUFFIXES",
@@ -64,7 +65,7 @@ YCB_CANDIDATES = (
 )
 
 
-class MeshError(ValueError):
+class MeshError(VacgraspError, ValueError):
     """A mesh (file or arrays) that cannot be used; the message names the source and the problem."""
 
 
@@ -407,11 +408,6 @@ def _find_mesh_files(folder: Path) -> dict[str, Path]:
                     add(entry.name, entry / candidate)
                     break
     return files
-
-
-# Faces are stored in the leaf order of a median-split tree over their centres, so consecutive
-# blocks of this many faces are spatially compact clusters: culling tests clusters, then faces.
-CLUSTER_SIZE = 16
 
 
 def _cluster_order(points: np.ndarray, size: int = CLUSTER_SIZE) -> np.ndarray:

@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vacgrasp_jax.geometry import to_grasp_frames
-from vacgrasp_jax.types import Gripper
+from vacgrasp_jax.types import PATCH_SIZE, Gripper
 
 __all__ = [
     "PATCH_SIZE",
@@ -53,7 +53,6 @@ __all__ = [
     "soft_patches_from_points",
 ]
 
-PATCH_SIZE = 24
 # `soft_patches_from_points`: the surrogate's band edge fades out over this depth [m].
 _BAND_FADE = 1e-3
 
