@@ -335,10 +335,10 @@ def test_broken_mesh_is_skipped_and_recorded(tmp_path):
 
 def test_shipped_experiments_load():
     """Every shipped experiment file loads with the loader its command uses."""
+    from vacgrasp_jax.data.design_study import load_design_config
     from vacgrasp_jax.grasping.benchmark import load_benchmark_config
     from vacgrasp_jax.grasping.clutter_data import load_clutter_config
     from vacgrasp_jax.learn.experiment import load_experiment
-    from vacgrasp_jax.data.design_study import load_design_config
 
     for path in sorted((REPO / "experiments").glob("*.toml")):
         if path.name.startswith("benchmark"):
