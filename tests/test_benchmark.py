@@ -170,6 +170,7 @@ def finished(tmp_path_factory):
     return out, summary
 
 
+@pytest.mark.slow  # a whole benchmark run (~70 s), shared by these four
 def test_benchmark_writes_its_files(finished):
     out, summary = finished
     assert summary["rounds"] == 2
@@ -188,6 +189,7 @@ def test_benchmark_writes_its_files(finished):
     assert "| center |" in table and "/ 100.0" in table  # ours beside the paper's 100 % at L1
 
 
+@pytest.mark.slow  # a whole benchmark run (~70 s), shared by these four
 def test_round_is_deterministic_given_its_seed(finished):
     out, _ = finished
     scene = load_scene(out / "scenes" / "L1-0.json")
@@ -199,6 +201,7 @@ def test_round_is_deterministic_given_its_seed(finished):
     assert [a.point for a in first.attempts] == [a.point for a in again.attempts]
 
 
+@pytest.mark.slow  # a whole benchmark run (~70 s), shared by these four
 def test_resume_after_a_kill_gives_the_same_files(finished, tmp_path):
     out, _ = finished
     resumed = tmp_path / "resumed"
@@ -234,6 +237,7 @@ def test_ray_backend_gives_the_serial_results(finished, tmp_path):
     assert _untimed(tmp_path / "ray" / "attempts.jsonl") == _untimed(out / "attempts.jsonl")
 
 
+@pytest.mark.slow  # a whole benchmark run (~70 s), shared by these four
 def test_another_config_in_the_same_folder_is_refused(finished):
     out, _ = finished
     other = dataclasses.replace(CONFIG, seed=1)

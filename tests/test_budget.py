@@ -53,6 +53,7 @@ def test_a_batch_overflows_from_the_grasp_whose_part_ends_beyond_its_list():
     np.testing.assert_array_equal(over, [False, False, True, True, True])
 
 
+@pytest.mark.slow  # ~25 s: the probe compiled at two list sizes
 def test_the_probe_counts_again_at_its_larger_limits_where_the_first_overflow(monkeypatch):
     mesh = default_objects()["torus"]
     centers, approaches = sample_surface_grasps(to_trimesh(mesh), 16, seed=3)

@@ -224,6 +224,7 @@ def test_show_grasp_writes_png(capsys, tmp_path):
     assert out.stat().st_size > 10_000
 
 
+@pytest.mark.slow  # ~40 s: the demo end to end, pictures included
 def test_demo_writes_results_and_pictures(capsys, tmp_path):
     out = tmp_path / "demo"
     code, stdout, err = run(

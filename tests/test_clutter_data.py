@@ -47,6 +47,7 @@ def _scene(boxes: dict[str, tuple[tuple[float, float, float], tuple[float, float
     return scene, library, JudgeWorld([library[n] for n in boxes], bodies)
 
 
+@pytest.mark.slow  # ~25 s: a rendered view judged candidate by candidate
 def test_a_view_is_labelled_by_the_oracle_at_its_own_candidates():
     # A low wide box and a tall one beside it: grasps on the low box near the tall one collide
     # or see it in front, and must carry the oracle's label, row by row.

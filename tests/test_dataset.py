@@ -215,6 +215,7 @@ _CRASH_SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow  # ~30 s: a writer killed at every stage, each resumed
 def test_kill_minus_9_anywhere_then_resume(tmp_path: Path, reference: Path):
     """Real SIGKILLs before/after atomic renames (config, manifest, shards), then a clean run."""
     import inspect

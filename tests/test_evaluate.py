@@ -101,6 +101,7 @@ def report(runs, dataset_dir, tmp_path_factory) -> tuple[dict, Path]:
     return result, out
 
 
+@pytest.mark.slow  # a whole evaluation report (~35 s), shared by these seven
 def test_report_layout(report):
     result, out = report
     on_disk = json.loads((out / "report.json").read_text())
@@ -143,6 +144,7 @@ def test_report_layout(report):
     assert summary["paper"]["mae"] == 0.049
 
 
+@pytest.mark.slow  # a whole evaluation report (~35 s), shared by these seven
 def test_metrics_are_finite_and_match_numpy(report, runs, dataset_dir):
     result, out = report
     arrays = np.load(out / "predictions.npz")
@@ -170,6 +172,7 @@ def test_metrics_are_finite_and_match_numpy(report, runs, dataset_dir):
             assert not isinstance(value, float) or np.isfinite(value)
 
 
+@pytest.mark.slow  # a whole evaluation report (~35 s), shared by these seven
 def test_resynthesis_keeps_grasps_and_changes_patches(report):
     result, _ = report
     own, other = result["resynthesis"]["0.004"], result["resynthesis"]["0.002"]
@@ -182,6 +185,7 @@ def test_resynthesis_keeps_grasps_and_changes_patches(report):
     assert result["summary"]["resynthesis_ok"]
 
 
+@pytest.mark.slow  # a whole evaluation report (~35 s), shared by these seven
 def test_latency_and_attention(report):
     result, _ = report
     for name in ("ga-cnn", "cnn"):
@@ -197,6 +201,7 @@ def test_latency_and_attention(report):
             assert share is None or 0.0 <= share <= 1.0
 
 
+@pytest.mark.slow  # a whole evaluation report (~35 s), shared by these seven
 def test_quality_map_arrays(report):
     result, out = report
     qmap = np.load(out / "quality_map.npz")
@@ -221,6 +226,7 @@ def test_regression_metrics_known_cases():
         regression_metrics(q, q[:3])
 
 
+@pytest.mark.slow  # a whole evaluation report (~35 s), shared by these seven
 def test_resynthesis_relabel_reproduces_q(report, dataset_dir):
     """With the labels recomputed too, q is bit-identical to the stored one (the programs are
     those the dataset fixture and the report compiled: nothing new to compile)."""
@@ -245,6 +251,7 @@ def test_test_grasps_cap_and_map_object_errors(dataset_dir):
         quality_map({}, dataset, "cube")  # a training object
 
 
+@pytest.mark.slow  # a whole evaluation report (~35 s), shared by these seven
 def test_noise_levels_share_one_synthesis_program(report, dataset_dir):
     """Re-observing units at a noise level no run has used compiles nothing: σ_C is traced, so
     the dataset's own observe program (compiled by the fixture's synthesis) serves every σ."""

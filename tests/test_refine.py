@@ -96,10 +96,11 @@ def test_refine_bad_input(capsule):
 def _fd_check(mesh, center, approach, h):
     """Gradient of q in (center, approach) vs central differences, float64."""
 
+    @jax.jit  # one program for the twelve evaluations (op by op they took minutes)
     def q(c, d):
         return surface_quality(mesh, c[None], d[None], Gripper(), Settings()).q[0]
 
-    grad = jax.grad(q, argnums=(0, 1))(center, approach)
+    grad = jax.jit(jax.grad(q, argnums=(0, 1)))(center, approach)
     fd = []
     for which in range(2):
         row = []

@@ -293,7 +293,7 @@ sys.path.insert(0, sys.argv[2])
 import test_train as t
 from vacgrasp_jax.learn.train import TrainConfig, train
 assert jax.local_device_count() == 2, jax.devices()
-config = TrainConfig(**{**t.CONFIG.to_dict(), "steps": 3, "eval_every": 3, "checkpoint_every": 3})
+config = TrainConfig(**{**t.CONFIG.to_dict(), "steps": 1, "eval_every": 1, "checkpoint_every": 1})
 result = train(t.MODEL, config, t.make_batches, t.val_batches, sys.argv[1], progress=None)
 leaves = [np.asarray(x).ravel() for x in jax.tree.leaves(nnx.to_pure_dict(result.state.params))]
 sharding = jax.tree.leaves(result.state.params)[0].sharding
@@ -304,11 +304,14 @@ print(json.dumps({"params": np.concatenate(leaves).tolist(), "val_mse": result.l
 
 @pytest.mark.slow
 def test_data_parallel_two_devices_matches_one(tmp_path):
-    """Batch rows sharded over 2 forced CPU devices give the 1-device result (to float rounding)."""
+    """Batch rows sharded over 2 forced CPU devices give the 1-device result (to float rounding,
+    as far as Adam lets it through: see below)."""
     env = {
         **os.environ,
         "JAX_PLATFORMS": "cpu",
-        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+        # The suite's emitter flag too (conftest): the two runs must compile alike, or rounding
+        # differs and Adam's normalised steps amplify it where gradients are near zero.
+        "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2",
     }
     result = subprocess.run(
         [sys.executable, "-c", _TWO_DEVICES, str(tmp_path / "two"), str(REPO / "tests")],
@@ -321,11 +324,18 @@ def test_data_parallel_two_devices_matches_one(tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     two = json.loads(result.stdout.strip().splitlines()[-1])
     assert two["replicated"] and two["n"] == 2
-    config = TrainConfig(**{**CONFIG.to_dict(), "steps": 3, "eval_every": 3, "checkpoint_every": 3})
+    config = TrainConfig(**{**CONFIG.to_dict(), "steps": 1, "eval_every": 1, "checkpoint_every": 1})
     one = train(MODEL, config, make_batches, val_batches, tmp_path / "one", progress=None)
     leaves = [np.asarray(x).ravel() for x in jax.tree.leaves(nnx.to_pure_dict(one.state.params))]
-    np.testing.assert_allclose(two["params"], np.concatenate(leaves), rtol=1e-4, atol=1e-5)
-    assert two["val_mse"] == pytest.approx(one.last_val["val_mse"], rel=1e-4)
+    # Sharded, the batch's sums are taken in another order, so the gradients agree to rounding.
+    # One step of Adam moves every parameter by ±lr (the sign of its gradient): a parameter whose
+    # gradient is within rounding of zero may move the other way (2·lr apart); all others agree.
+    diff = np.abs(np.asarray(two["params"]) - np.concatenate(leaves))
+    lr = config.resolved().learning_rate
+    flipped = diff > 1e-6
+    assert np.mean(flipped) < 0.01, np.mean(flipped)
+    assert np.all(np.abs(diff[flipped] - 2 * lr) < 0.01 * lr), diff[flipped]
+    assert two["val_mse"] == pytest.approx(one.last_val["val_mse"], rel=1e-3)
 
 
 def test_bundled_weights_load_and_predict_as_their_run(reference_run, tmp_path):

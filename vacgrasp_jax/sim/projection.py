@@ -522,6 +522,11 @@ def _walk_faces(listed: _Listed, start, height, limit, band, jump, going, hops, 
     """`follow_faces` over the faces `listed`: the radius, height and arc length reached. With
     `fronts` False a face entering in front of the one followed, midway along it, is not looked
     for (one pass over the list per hop less)."""
+    # No gradients (`follow_faces`): what the walk finds is bookkeeping, and its loop cannot be
+    # reverse-differentiated; a traced gripper (`GripperDesign`) would carry its radii in.
+    listed, start, height, limit, band, jump, going = jax.lax.stop_gradient(
+        (listed, start, height, limit, band, jump, going)
+    )
     b, n_spokes = start.shape
     cells = b * n_spokes
     columns = (listed.entry, listed.exit, listed.z0, listed.slope, listed.cell)
