@@ -121,7 +121,7 @@ def _embedded_mesh(name: str):
 
 def _resolve_mesh(spec: str, units: str):
     """`Mesh` and a description for MESH: an existing file path, else an embedded object name."""
-    from vacgrasp_jax.world.meshes import MeshError, load_mesh
+    from vacgrasp_jax.world.meshes import load_mesh
     from vacgrasp_jax.world.objects import OBJECT_NAMES
 
     path = Path(spec)
@@ -129,9 +129,7 @@ def _resolve_mesh(spec: str, units: str):
         if path.is_dir():
             raise CliError(f"{spec}: is a folder, not a mesh file")
         try:
-            mesh = load_mesh(path, units=units)
-        except MeshError as error:
-            raise CliError(str(error)) from None
+            mesh = load_mesh(path, units=units)  # a MeshError is reported by `main`
         except OSError as error:
             raise CliError(f"{spec}: cannot read ({error.strerror or error})") from None
         return mesh, f"{spec} (file, units {units})"

@@ -142,7 +142,7 @@ def _objects_folder(text: str | None) -> Path | None:
 
 def _cmd_scene_make(args: argparse.Namespace) -> int:
     from vacgrasp_jax.grasping.physics import PhysicsConfig, PhysicsError
-    from vacgrasp_jax.grasping.scenes import SceneConfig, SceneError, make_scene, save_scene
+    from vacgrasp_jax.grasping.scenes import SceneConfig, make_scene, save_scene
 
     folder = _objects_folder(args.objects)
     out = _writable_file(Path(args.out), "--out")
@@ -150,22 +150,17 @@ def _cmd_scene_make(args: argparse.Namespace) -> int:
     table = _finite(args.table_size, "--table-size")
     if not table > 0:
         raise CliError(f"--table-size must be > 0, got {table}")
-    try:
-        config = SceneConfig(
-            n_objects=args.count, scale=(lo, hi), pieces=args.pieces,
-            physics=PhysicsConfig(table_size=table),
-        )  # fmt: skip
-    except SceneError as error:
-        raise CliError(str(error)) from None
+    config = SceneConfig(
+        n_objects=args.count, scale=(lo, hi), pieces=args.pieces,
+        physics=PhysicsConfig(table_size=table),
+    )  # fmt: skip
     start = time.perf_counter()
     try:
         scene = make_scene(
             args.level, args.seed, objects=None if folder is None else args.objects,
             config=config, progress=None if args.quiet else _progress,
         )  # fmt: skip
-    except SceneError as error:
-        raise CliError(str(error)) from None
-    except PhysicsError as error:
+    except PhysicsError as error:  # a failure while computing, not bad input
         raise CliError(str(error), EXIT_RUNTIME) from None
     save_scene(scene, out)
     last = scene.log[-1]
@@ -181,15 +176,12 @@ def _cmd_scene_make(args: argparse.Namespace) -> int:
 
 
 def _cmd_scene_show(args: argparse.Namespace) -> int:
-    from vacgrasp_jax.grasping.scenes import SceneError, load_scene, scene_library
+    from vacgrasp_jax.grasping.scenes import load_scene, scene_library
 
     out = _writable_file(Path(args.out), "--out")
     folder = _objects_folder(args.objects)
-    try:
-        scene = load_scene(args.scene)
-        library = scene_library(scene, None if folder is None else args.objects)
-    except SceneError as error:
-        raise CliError(str(error)) from None
+    scene = load_scene(args.scene)
+    library = scene_library(scene, None if folder is None else args.objects)
     from vacgrasp_jax.viz import plot_scene
 
     plot_scene(scene, library, path=out)
@@ -234,7 +226,7 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
-    from vacgrasp_jax.grasping.planning import DepthImageError, plan_grasps, read_depth_image
+    from vacgrasp_jax.grasping.planning import plan_grasps, read_depth_image
     from vacgrasp_jax.learn.checkpoint import CheckpointError, load_model
 
     fx, fy, cx, cy = (_finite(v, "--intrinsics") for v in args.intrinsics)
@@ -242,10 +234,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         raise CliError(f"--intrinsics: focal lengths must be positive, got fx={fx:g}, fy={fy:g}")
     if args.max_depth is not None and not (math.isfinite(args.max_depth) and args.max_depth > 0):
         raise CliError(f"--max-depth must be a positive number of metres, got {args.max_depth}")
-    try:
-        depth = read_depth_image(args.depth)
-    except DepthImageError as error:
-        raise CliError(str(error)) from None
+    depth = read_depth_image(args.depth)
     mask = None
     if args.max_depth is not None:
         mask = (depth > 0) & (depth <= args.max_depth)

@@ -138,10 +138,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from vacgrasp_jax.learn.checkpoint import CheckpointError, load_model
+    from vacgrasp_jax.learn.checkpoint import load_model
     from vacgrasp_jax.learn.export import (
         EXTRA_HINT,
-        ExportError,
         check_onnx,
         check_patches,
         export_onnx,
@@ -153,19 +152,11 @@ def _cmd_export(args: argparse.Namespace) -> int:
         require_onnx()
         if args.check:
             import onnxruntime  # noqa: F401
-    except ExportError as error:
-        raise CliError(str(error)) from None
     except ImportError:
         raise CliError(f"--check needs onnxruntime (--check 0 skips it): {EXTRA_HINT}") from None
     path = _writable_file(Path(args.onnx), "--onnx")
-    try:
-        predictor = load_model(args.model, which=args.which)
-    except CheckpointError as error:
-        raise CliError(str(error)) from None
-    try:
-        export_onnx(predictor, path)
-    except ExportError as error:
-        raise CliError(str(error)) from None
+    predictor = load_model(args.model, which=args.which)
+    export_onnx(predictor, path)
     config = predictor.model_config
     info = {
         "onnx": str(path),
