@@ -25,6 +25,7 @@ import jax
 import numpy as np
 import trimesh
 
+from vacgrasp_jax.grasping.clutter_data import draw_order
 from vacgrasp_jax.grasping.collision import CollisionConfig, CollisionFilter
 from vacgrasp_jax.grasping.judge import JudgeWorld
 from vacgrasp_jax.grasping.loop import _attempt_seeds
@@ -38,10 +39,6 @@ from vacgrasp_jax.grasping.scenes import (
     object_library,
     scene_library,
 )
-
-
-def _draw_order(points, approaches, patches):
-    return -np.arange(len(points), dtype=np.float32)
 
 
 def _views(args):
@@ -89,7 +86,7 @@ def main() -> None:
         view = observe_scene(scene, library, seed=noise_seed, n_faces=faces)
         plan = jax.device_get(
             plan_grasps(
-                view.depth, view.camera, scorer=_draw_order, n_candidates=args.candidates,
+                view.depth, view.camera, scorer=draw_order, n_candidates=args.candidates,
                 mode="se3", seed=plan_seed, camera_pose=view.pose, mask=view.mask, map_stride=16,
             )
         )  # fmt: skip

@@ -151,6 +151,12 @@ class ClutterDataConfig:
         return self.scenes.scene_config()
 
 
+def draw_order(points, approaches, patches) -> np.ndarray:
+    """A `plan_grasps` scorer that ranks candidates in their draw order (valid rows first, in
+    order): every candidate drawn, none preferred."""
+    return -np.arange(len(points), dtype=np.float32)
+
+
 def load_clutter_config(path, overrides: Sequence[str] = ()) -> ClutterDataConfig:
     """`ClutterDataConfig` from a TOML file (None: the defaults) and `key=value` overrides."""
     return load_config(path, overrides, schema=ClutterDataConfig)
@@ -223,9 +229,6 @@ def view_records(
         return records
     if world is None:
         world = JudgeWorld.from_scene(scene, library, config=judge)
-
-    def draw_order(points, approaches, patches):  # rank = draw order: valid rows first, in order
-        return -np.arange(len(points), dtype=np.float32)
 
     plan = jax.device_get(plan_grasps(
         seen.depth, seen.camera, scorer=draw_order, n_candidates=n_candidates, mode=mode,
