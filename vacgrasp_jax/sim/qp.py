@@ -47,6 +47,8 @@ of the optimal value (envelope theorem). No iteration is unrolled.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -171,6 +173,254 @@ def _ldl_solver(mat: jax.Array):
     return solve
 
 
+class _Problem(NamedTuple):
+    """The scaled QP of one grasp, as the iterations read it (module doc); n_pad = n rounded up to
+    `_LANES`, the padding inert.
+
+    Attributes:
+      rows: (5, n_pad) R = (Ĝ with the torque row in force units; m the contact mask).
+      pairs: (15, n_pad) the products of R's rows in `_PAIRS` order (the Gram matrix's terms).
+      lower, upper: (4,) the wrench limits, in R's units.
+      target: (4,) Λ̂.
+      hessian: (4,) the cost's diagonal on Ĝ W, scaled to unit curvature.
+      penalty: (4,) κ in the same scale.
+      sigma_w: σ_W, the weight box's half-width.
+    """
+
+    rows: jax.Array
+    pairs: jax.Array
+    lower: jax.Array
+    upper: jax.Array
+    target: jax.Array
+    hessian: jax.Array
+    penalty: jax.Array
+    sigma_w: float
+
+    @property
+    def n_ineq(self) -> int:
+        return 2 * self.rows.shape[1] + 12
+
+
+class _State(NamedTuple):
+    """The interior-point iterate: the box slacks and duals (n_pad,) each, the limits' slacks and
+    duals (3, 4) (rows: s₃ or z₃, s₄ or z₄, s₅ = t or z₅), y = Ĝ w (4,) and the equality's dual ν."""
+
+    s1: jax.Array
+    s2: jax.Array
+    z1: jax.Array
+    z2: jax.Array
+    s_small: jax.Array
+    z_small: jax.Array
+    y: jax.Array
+    nu: jax.Array
+
+
+class _Newton(NamedTuple):
+    """The Newton system at an iterate (`_linearise`): per triangle (n_pad,) D⁻¹, 1/s₁, 1/s₂ and
+    D⁻¹(1/s₁ − 1/s₂); the Gram matrix R D⁻¹ Rᵀ (5, 5); the limits' σ = z/s (3, 4) with their sums
+    h_tt, h_wt (4,) and Ĝ's metric e (4,) once t is eliminated; the dual residuals r_y, r_t (4,);
+    the mean gap; and `solve`, the 5 × 5 system's solver."""
+
+    dinv: jax.Array
+    inv1: jax.Array
+    inv2: jax.Array
+    centring: jax.Array
+    gram: jax.Array
+    sig: jax.Array
+    h_tt: jax.Array
+    h_wt: jax.Array
+    e: jax.Array
+    r_y: jax.Array
+    r_t: jax.Array
+    gap: jax.Array
+    solve: Callable[[jax.Array], jax.Array]
+
+
+class _Step(NamedTuple):
+    """A Newton step (`_newton_step`): p (5,) with dw = D⁻¹(Rᵀp + h), dν, dy (4,), the limits'
+    ds, dz (3, 4), and the largest step those allow, as 1/α."""
+
+    p: jax.Array
+    d_nu: jax.Array
+    dy: jax.Array
+    ds: jax.Array
+    dz: jax.Array
+    bound: jax.Array
+
+
+def _scaled_problem(matrix, contact, pressure, gripper) -> tuple[_Problem, jax.Array, jax.Array]:
+    """The problem of one grasp with rows scaled so the torque is a force (T_z / r_G) and the cost
+    to unit curvature (Ĝ is O(1/n)); also returns the row scale (4,) and the cost scale ()."""
+    n = matrix.shape[1]
+    n_pad = -(-n // _LANES) * _LANES
+    # The objective keeps the paper's T_z² through the weight r_G².
+    row_scale = violation_weights(gripper).astype(matrix.dtype)
+    weight = 1.0 / row_scale**2
+    g = jnp.pad(matrix * row_scale[:, None], ((0, 0), (0, n_pad - n)))
+    dtype = g.dtype
+    m = jnp.pad(contact.astype(dtype), (0, n_pad - n))
+    rows = jnp.concatenate([g, m[None]])
+    pairs = jnp.stack([rows[i] * rows[j] for i, j in _PAIRS])
+    lower, upper = wrench_limits(pressure, gripper)
+    curvature = jnp.sum(weight[:, None] * g * g)
+    cost = jnp.where(curvature > 1e-12, 1.0 / jnp.maximum(curvature, 1e-12), 1.0)
+    problem = _Problem(
+        rows=rows,
+        pairs=pairs,
+        lower=lower * row_scale,
+        upper=upper * row_scale,
+        target=jnp.asarray(IDEAL_WRENCH, dtype),
+        hessian=cost * weight,
+        penalty=cost * gripper.infeasible_penalty * jnp.ones(4, dtype),
+        sigma_w=gripper.weight_spread,
+    )
+    return problem, row_scale, cost
+
+
+def _start(problem: _Problem, pressure: jax.Array) -> tuple[_State, jax.Array]:
+    """The start (module doc): s₁ = s₂ = σ_W, z₁ = z₂ = 1, so every box product is μ₀ = σ_W; the
+    limits' slacks just above the violation at w = 1. Returns it and its mean gap."""
+    rows, lower, upper = problem.rows, problem.lower, problem.upper
+    n_pad, dtype = rows.shape[1], rows.dtype
+    mu0 = problem.sigma_w
+    y = rows[:4] @ jnp.ones(n_pad, dtype)
+    t = jnp.maximum(jnp.maximum(lower - y, y - upper), 0.0) + 0.01 * jnp.maximum(pressure, 1e-3)
+    t = t + 1e-3
+    s_small = jnp.stack([upper + t - y, y - lower + t, t])
+    z3, z4 = mu0 / s_small[0], mu0 / s_small[1]
+    z_small = jnp.stack([z3, z4, jnp.maximum(problem.penalty - z3 - z4, mu0 / t)])
+    box = jnp.full(n_pad, problem.sigma_w, dtype)
+    ones = jnp.ones(n_pad, dtype)
+    state = _State(box, box, ones, ones, s_small, z_small, y, jnp.zeros((), dtype))
+    return state, (2 * n_pad * mu0 + jnp.sum(s_small * z_small)) / problem.n_ineq
+
+
+def _linearise(problem: _Problem, state: _State) -> _Newton:
+    """The Newton system at `state`, with t eliminated (module doc, Cost)."""
+    s1, s2, z1, z2, s_small, z_small, y, _ = state
+    dtype = s1.dtype
+    # Per triangle, with one division: D⁻¹, 1/s₁, 1/s₂ and D⁻¹(1/s₁ − 1/s₂).
+    s12 = s1 * s2
+    dual = z1 * s2 + z2 * s1
+    rec = 1.0 / (s12 * dual)
+    dinv = s12 * s12 * rec
+    gram = _symmetric(problem.pairs @ dinv)  # R D⁻¹ Rᵀ
+    gap = (_sum(s1 * z1 + s2 * z2) + jnp.sum(s_small * z_small)) / problem.n_ineq
+    # Wrench limits: eliminate t; E is Ĝ's metric after that, written without cancellation.
+    sig = z_small / s_small
+    h_tt = jnp.sum(sig, axis=0)
+    e = problem.hessian + (4.0 * sig[0] * sig[1] + (sig[0] + sig[1]) * sig[2]) / h_tt
+    # diag(E⁻¹, 0) + R D⁻¹ Rᵀ; without contact the equality is void (its row is zero).
+    inner = gram + jnp.diag(jnp.concatenate([1.0 / e, jnp.zeros(1, dtype)]))
+    no_equality = jnp.zeros((5, 5), dtype).at[4, 4].set(1.0)
+    return _Newton(
+        dinv=dinv,
+        inv1=s2 * dual * rec,
+        inv2=s1 * dual * rec,
+        centring=(s2 - s1) * s12 * rec,
+        gram=gram,
+        sig=sig,
+        h_tt=h_tt,
+        h_wt=sig[1] - sig[0],  # H_wt = Ĝᵀ diag(h_wt)
+        e=e,
+        # Dual residuals: r_w = Ĝᵀ r_y − m ν − z₁ + z₂ (the box part cancels in every step) and r_t.
+        r_y=problem.hessian * (y - problem.target) + z_small[0] - z_small[1],
+        r_t=problem.penalty - jnp.sum(z_small, axis=0),
+        gap=gap,
+        solve=_ldl_solver(inner + jnp.where(gram[4, 4] > 0, 0.0, 1.0) * no_equality),
+    )
+
+
+def _newton_step(state: _State, newton: _Newton, r_small, box_rhs) -> _Step:
+    """Newton step towards s∘z = s∘z + r_c, where r_small is r_c of the limits (3, 4) and the box
+    r_c enters through box_rhs = R D⁻¹ h (5,) (h its part of the w right-hand side)."""
+    s_small, z_small, nu = state.s_small, state.z_small, state.nu
+    sig, h_tt, h_wt, e = newton.sig, newton.h_tt, newton.h_wt, newton.e
+    q = r_small / s_small
+    rhs_t = -newton.r_t + jnp.sum(q, axis=0)
+    c = jnp.concatenate([q[1] - q[0] - h_wt * rhs_t / h_tt - newton.r_y, nu[None]])
+    v = newton.solve(newton.gram @ c + box_rhs)
+    # Woodbury's v = (E Ĝ dw, −dν) gives dy = Ĝ dw without summing over R: an active limit
+    # drives its slack and t to zero together, and then (ds₃, ds₄, dt), written here
+    # without the cancelling dt ∓ dy, need dy to more digits than a sum would give.
+    dy = v[:4] / e
+    coupling = jnp.stack([-(2.0 * sig[1] + sig[2]), 2.0 * sig[0] + sig[2], -h_wt])
+    ds = (rhs_t + coupling * dy) / h_tt
+    dz = (r_small - z_small * ds) / s_small
+    bound = jnp.max(jnp.maximum(-ds / s_small, -dz / z_small))
+    return _Step(c - v, -v[4], dy, ds, dz, bound)
+
+
+def _iteration(problem: _Problem, gap0: jax.Array, state: _State) -> _State:
+    """One Mehrotra predictor–corrector iteration; a converged or broken step stays put."""
+    s1, s2, z1, z2, s_small, z_small = state[:6]
+    rows = problem.rows
+    newton = _linearise(problem, state)
+    dinv, inv1, inv2, gap = newton.dinv, newton.inv1, newton.inv2, newton.gap
+
+    def expand(p):
+        return sum(p[i] * rows[i] for i in range(5))
+
+    # Predictor (affine scaling): h = 0. With dz₁ = −z₁(1 + dw/s₁), dz₂ = −z₂(1 − dw/s₂):
+    affine = _newton_step(state, newton, -s_small * z_small, jnp.zeros(5, s1.dtype))
+    dw_a = dinv * expand(affine.p)
+    x1, x2 = dw_a * inv1, dw_a * inv2
+    c1, c2 = z1 * (1.0 + x1), z2 * (1.0 - x2)  # −dz₁, −dz₂
+    bound_box = _max(jnp.maximum(jnp.maximum(-x1, x2), 1.0 + jnp.maximum(x1, -x2)))
+    alpha_a = 1.0 / jnp.maximum(jnp.maximum(bound_box, affine.bound), 1.0)
+    # Gap after the affine step: every pair has s dz + z ds = −s z, so it is quadratic in α.
+    cross = _sum(dw_a * (c2 - c1)) + jnp.sum(affine.ds * affine.dz)
+    n_ineq = problem.n_ineq
+    gap_a = ((1.0 - alpha_a) * gap * n_ineq + alpha_a**2 * cross) / n_ineq
+    mu = jnp.clip(gap_a / jnp.maximum(gap, 1e-30), 0.0, 1.0) ** 3 * gap
+    # Corrector: r_c = μ − s z − ds_a dz_a, whose box part in the w right-hand side is
+    # h = μ(1/s₁ − 1/s₂) + dw_a(c₁/s₁ + c₂/s₂).
+    box_w = mu * newton.centring + dinv * dw_a * (c1 * inv1 + c2 * inv2)  # D⁻¹ h
+    r_small = mu - s_small * z_small - affine.ds * affine.dz
+    step = _newton_step(state, newton, r_small, rows @ box_w)
+    dw = dinv * expand(step.p) + box_w
+    dz1 = (mu + dw_a * c1 - z1 * dw) * inv1 - z1
+    dz2 = (mu - dw_a * c2 + z2 * dw) * inv2 - z2
+    bound = jnp.maximum(
+        step.bound,
+        _max(jnp.maximum(jnp.maximum(-dw * inv1, dw * inv2), -jnp.minimum(dz1 / z1, dz2 / z2))),
+    )
+    # Converged, or round-off has broken the step: stay (a fixed budget must not decay).
+    ok = (gap > GAP_FLOOR * gap0) & jnp.isfinite(bound) & jnp.isfinite(step.d_nu)
+    alpha = jnp.where(ok, 0.99 / jnp.maximum(bound, 1.0), 0.0)
+    move = alpha > 0
+
+    def advance(x, dx):
+        return jnp.where(move, x + alpha * dx, x)
+
+    return _State(
+        advance(s1, dw),
+        jnp.where(move, s2 - alpha * dw, s2),
+        advance(z1, dz1),
+        advance(z2, dz2),
+        advance(s_small, step.ds),
+        advance(z_small, step.dz),
+        advance(state.y, step.dy),
+        advance(state.nu, step.d_nu),
+    )
+
+
+def _recover(state, matrix, contact, pressure, gripper, row_scale, cost) -> QPSolution:
+    """The solution in the paper's units from the last iterate: w from the smaller slack, which
+    float32 resolves best; λ unscaled; the wrench, violation and value at those weights."""
+    sigma_w = gripper.weight_spread
+    s1, s2 = state.s1, state.s2
+    w = jnp.where(s1 <= s2, (1.0 - sigma_w) + s1, (1.0 + sigma_w) - s2)[: matrix.shape[1]]
+    weights = jnp.where(contact, w, 1.0)
+    multipliers = row_scale * (state.z_small[0] - state.z_small[1]) / cost
+    wrench = matrix @ weights
+    lower, upper = wrench_limits(pressure, gripper)
+    gap = jnp.maximum(lower - wrench, 0.0) + jnp.maximum(wrench - upper, 0.0)
+    violation = jnp.max(violation_weights(gripper) * gap)
+    value = elastic_value(weights, multipliers, matrix, pressure, gripper)
+    return QPSolution(weights, multipliers, wrench, value, violation)
+
+
 def solve_weights(
     matrix: jax.Array,
     contact: jax.Array,
@@ -184,145 +434,21 @@ def solve_weights(
     s₁ = w − (1 − σ_W) ≥ 0, s₂ = (1 + σ_W) − w ≥ 0, s₃ = u + t − y ≥ 0, s₄ = y − l + t ≥ 0,
     s₅ = t ≥ 0 with y = Ĝ w, duals z₁…z₅; the equality Σ_contact w = n_c, dual ν. Triangles out of
     contact keep their box but appear nowhere else, so they sit at w = 1.
+
+    Args:
+      matrix: (4, n) Ĝ, the normalised grasp matrix.
+      contact: (n,) bool, the triangles in contact.
+      pressure: () p.
+      gripper: σ_W, μ, r_G and κ.
+      iterations: the fixed budget of interior-point iterations.
     """
     matrix, pressure = jax.lax.stop_gradient((matrix, pressure))
-    n = matrix.shape[1]
-    n_pad = -(-n // _LANES) * _LANES
-    # Torque row in force units (T_z / r_G) so that rows and penalties share one scale; the
-    # objective keeps the paper's T_z² through the weight r_G².
-    row_scale = violation_weights(gripper).astype(matrix.dtype)
-    weight = 1.0 / row_scale**2
-    g = jnp.pad(matrix * row_scale[:, None], ((0, 0), (0, n_pad - n)))
-    dtype = g.dtype
-    m = jnp.pad(contact.astype(dtype), (0, n_pad - n))
-    rows = jnp.concatenate([g, m[None]])
-    pairs = jnp.stack([rows[i] * rows[j] for i, j in _PAIRS])
-    sigma_w = gripper.weight_spread
-    lower, upper = wrench_limits(pressure, gripper)
-    lower, upper = lower * row_scale, upper * row_scale
-    target = jnp.asarray(IDEAL_WRENCH, dtype)
-    # Cost scaled to unit curvature (Ĝ is O(1/n)); the penalty scales with it.
-    curvature = jnp.sum(weight[:, None] * g * g)
-    cost = jnp.where(curvature > 1e-12, 1.0 / jnp.maximum(curvature, 1e-12), 1.0)
-    hessian = cost * weight
-    penalty = cost * gripper.infeasible_penalty * jnp.ones(4, dtype)
-    n_ineq = 2 * n_pad + 12
-    no_equality = jnp.zeros((5, 5), dtype).at[4, 4].set(1.0)
-
-    # Start (module doc): s₁ = s₂ = σ_W, z₁ = z₂ = 1, so every box product is μ₀ = σ_W.
-    mu0 = sigma_w
-    y = g @ jnp.ones(n_pad, dtype)
-    t = jnp.maximum(jnp.maximum(lower - y, y - upper), 0.0) + 0.01 * jnp.maximum(pressure, 1e-3)
-    t = t + 1e-3
-    s_small = jnp.stack([upper + t - y, y - lower + t, t])
-    z3, z4 = mu0 / s_small[0], mu0 / s_small[1]
-    z_small = jnp.stack([z3, z4, jnp.maximum(penalty - z3 - z4, mu0 / t)])
-    s1 = s2 = jnp.full(n_pad, sigma_w, dtype)
-    z1 = z2 = jnp.ones(n_pad, dtype)
-    nu = jnp.zeros((), dtype)
-    gap0 = (2 * n_pad * mu0 + jnp.sum(s_small * z_small)) / n_ineq
-
-    def iteration(state, _):
-        """Mehrotra predictor–corrector."""
-        s1, s2, z1, z2, s_small, z_small, y, nu = state
-        # Per triangle, with one division: D⁻¹, 1/s₁, 1/s₂ and D⁻¹(1/s₁ − 1/s₂).
-        s12 = s1 * s2
-        dual = z1 * s2 + z2 * s1
-        rec = 1.0 / (s12 * dual)
-        dinv = s12 * s12 * rec
-        inv1, inv2 = s2 * dual * rec, s1 * dual * rec
-        centring = (s2 - s1) * s12 * rec
-        gram = _symmetric(pairs @ dinv)  # R D⁻¹ Rᵀ
-        gap_box = _sum(s1 * z1 + s2 * z2)
-        gap = (gap_box + jnp.sum(s_small * z_small)) / n_ineq
-        # Wrench limits: eliminate t; E is Ĝ's metric after that, written without cancellation.
-        sig = z_small / s_small
-        h_tt = jnp.sum(sig, axis=0)
-        h_wt = sig[1] - sig[0]  # H_wt = Ĝᵀ diag(h_wt)
-        e = hessian + (4.0 * sig[0] * sig[1] + (sig[0] + sig[1]) * sig[2]) / h_tt
-        # Dual residuals: r_w = Ĝᵀ r_y − m ν − z₁ + z₂ (the box part cancels in every step) and r_t.
-        r_y = hessian * (y - target) + z_small[0] - z_small[1]
-        r_t = penalty - jnp.sum(z_small, axis=0)
-        # diag(E⁻¹, 0) + R D⁻¹ Rᵀ; without contact the equality is void (its row is zero).
-        inner = gram + jnp.diag(jnp.concatenate([1.0 / e, jnp.zeros(1, dtype)]))
-        solve = _ldl_solver(inner + jnp.where(gram[4, 4] > 0, 0.0, 1.0) * no_equality)
-
-        def step(r_small, box_rhs):
-            """Newton step towards s∘z = s∘z + r_c, where r_small is r_c of the limits and the box
-            r_c enters through box_rhs = R D⁻¹ h (h its part of the w right-hand side). Returns
-            p with dw = D⁻¹(Rᵀp + h), dν, dy and the limits' (ds, dz) with their step bound."""
-            q = r_small / s_small
-            rhs_t = -r_t + jnp.sum(q, axis=0)
-            c = jnp.concatenate([q[1] - q[0] - h_wt * rhs_t / h_tt - r_y, nu[None]])
-            v = solve(gram @ c + box_rhs)
-            p = c - v
-            # Woodbury's v = (E Ĝ dw, −dν) gives dy = Ĝ dw without summing over R: an active limit
-            # drives its slack and t to zero together, and then (ds₃, ds₄, dt), written here
-            # without the cancelling dt ∓ dy, need dy to more digits than a sum would give.
-            dy = v[:4] / e
-            coupling = jnp.stack([-(2.0 * sig[1] + sig[2]), 2.0 * sig[0] + sig[2], -h_wt])
-            ds = (rhs_t + coupling * dy) / h_tt
-            dz = (r_small - z_small * ds) / s_small
-            bound = jnp.max(jnp.maximum(-ds / s_small, -dz / z_small))
-            return p, -v[4], dy, ds, dz, bound
-
-        def expand(p):
-            return sum(p[i] * rows[i] for i in range(5))
-
-        # Predictor (affine scaling): h = 0. With dz₁ = −z₁(1 + dw/s₁), dz₂ = −z₂(1 − dw/s₂):
-        p_a, _, _, ds_a, dz_a, bound_a = step(-s_small * z_small, jnp.zeros(5, dtype))
-        dw_a = dinv * expand(p_a)
-        x1, x2 = dw_a * inv1, dw_a * inv2
-        c1, c2 = z1 * (1.0 + x1), z2 * (1.0 - x2)  # −dz₁, −dz₂
-        bound_box = _max(jnp.maximum(jnp.maximum(-x1, x2), 1.0 + jnp.maximum(x1, -x2)))
-        alpha_a = 1.0 / jnp.maximum(jnp.maximum(bound_box, bound_a), 1.0)
-        # Gap after the affine step: every pair has s dz + z ds = −s z, so it is quadratic in α.
-        cross = _sum(dw_a * (c2 - c1)) + jnp.sum(ds_a * dz_a)
-        gap_a = ((1.0 - alpha_a) * gap * n_ineq + alpha_a**2 * cross) / n_ineq
-        mu = jnp.clip(gap_a / jnp.maximum(gap, 1e-30), 0.0, 1.0) ** 3 * gap
-        # Corrector: r_c = μ − s z − ds_a dz_a, whose box part in the w right-hand side is
-        # h = μ(1/s₁ − 1/s₂) + dw_a(c₁/s₁ + c₂/s₂).
-        box_w = mu * centring + dinv * dw_a * (c1 * inv1 + c2 * inv2)  # D⁻¹ h
-        p, d_nu, dy, ds, dz, bound = step(mu - s_small * z_small - ds_a * dz_a, rows @ box_w)
-        dw = dinv * expand(p) + box_w
-        dz1 = (mu + dw_a * c1 - z1 * dw) * inv1 - z1
-        dz2 = (mu - dw_a * c2 + z2 * dw) * inv2 - z2
-        bound = jnp.maximum(
-            bound,
-            _max(jnp.maximum(jnp.maximum(-dw * inv1, dw * inv2), -jnp.minimum(dz1 / z1, dz2 / z2))),
-        )
-        # Converged, or round-off has broken the step: stay (a fixed budget must not decay).
-        ok = (gap > GAP_FLOOR * gap0) & jnp.isfinite(bound) & jnp.isfinite(d_nu)
-        alpha = jnp.where(ok, 0.99 / jnp.maximum(bound, 1.0), 0.0)
-        move = alpha > 0
-
-        def advance(x, dx):
-            return jnp.where(move, x + alpha * dx, x)
-
-        state = (
-            advance(s1, dw),
-            jnp.where(move, s2 - alpha * dw, s2),
-            advance(z1, dz1),
-            advance(z2, dz2),
-            advance(s_small, ds),
-            advance(z_small, dz),
-            advance(y, dy),
-            advance(nu, d_nu),
-        )
-        return state, None
-
-    state = (s1, s2, z1, z2, s_small, z_small, y, nu)
-    (s1, s2, _, _, _, z_small, _, _), _ = jax.lax.scan(iteration, state, None, length=iterations)
-    # w from the smaller slack, which float32 resolves best.
-    w = jnp.where(s1 <= s2, (1.0 - sigma_w) + s1, (1.0 + sigma_w) - s2)[:n]
-    weights = jnp.where(contact, w, 1.0)
-    multipliers = row_scale * (z_small[0] - z_small[1]) / cost
-    wrench = matrix @ weights
-    lower, upper = wrench_limits(pressure, gripper)
-    gap = jnp.maximum(lower - wrench, 0.0) + jnp.maximum(wrench - upper, 0.0)
-    violation = jnp.max(violation_weights(gripper) * gap)
-    value = elastic_value(weights, multipliers, matrix, pressure, gripper)
-    return QPSolution(weights, multipliers, wrench, value, violation)
+    problem, row_scale, cost = _scaled_problem(matrix, contact, pressure, gripper)
+    state, gap0 = _start(problem, pressure)
+    state, _ = jax.lax.scan(
+        lambda state, _: (_iteration(problem, gap0, state), None), state, None, length=iterations
+    )
+    return _recover(state, matrix, contact, pressure, gripper, row_scale, cost)
 
 
 def quality_from_value(value: jax.Array) -> jax.Array:
