@@ -304,36 +304,77 @@ def cull_faces(
     return idx % n_clusters, idx // n_clusters, ok, count.reshape(b, -1)[:, -1]
 
 
-def surface_profiles(
-    mesh: Mesh,
-    centers: jax.Array,
-    frames: jax.Array,
-    gripper: Gripper,
-    settings: Settings,
-) -> SurfaceProfiles:
-    """The surface profiles along every spoke for grasps at `centers` (B, 3) with `frames`
-    (B, 3, 3) (rows: GCS axes), at the list sizes of `settings` (each list holds its limit times
-    B, shared by the batch)."""
-    settings = settings.for_mesh(mesh)
-    layout = pad_layout(gripper)
-    n_spokes, n_profile = layout.n_spokes, len(layout.profile_radii)
+@struct.dataclass
+class _Footprint:
+    """Step 1: the faces of the clusters kept for a batch (K = B · `max_clusters` rows of
+    `CLUSTER_SIZE` faces, one row per cluster), in their grasp's GCS, without gradients.
+
+    Attributes:
+      xy: the six (K, 16) vertex coordinates (a_x, a_y, b_x, b_y, c_x, c_y).
+      centroid: the (K, 16) centroid's (x, y); radius, distance: (K, 16) its circle's radius and
+        its distance from the pad's axis.
+      ids: (K, 16) the faces' indices in the mesh; grasp: (K,) each row's grasp.
+      usable: (K, 16) turned towards the rays, within the band and the footprint.
+      ends: (B,) where each grasp's part of the cluster list ends.
+    """
+
+    xy: tuple
+    centroid: tuple
+    radius: jax.Array
+    distance: jax.Array
+    ids: jax.Array
+    grasp: jax.Array
+    usable: jax.Array
+    ends: jax.Array
+
+
+@struct.dataclass
+class _Crossings:
+    """Step 2's (face, spoke) crossings (`FacesAlong`, n of them) and the profile samples each
+    holds: lo, hi (n,), the first and last sample inside the face, `count` (n,) how many."""
+
+    faces: FacesAlong
+    lo: jax.Array
+    hi: jax.Array
+    count: jax.Array
+
+
+@struct.dataclass
+class _Hits:
+    """The exact ray test of each (face, sample) pair (m of them): the faces' nine GCS vertex
+    coordinates `coords` (m,) each, the pair's `spoke`, radius `r` and height `z`, whether the ray
+    hits, the profile cell (grasp · cells + spoke · n_profile + sample) it writes, and where each
+    grasp's part of the pair list ends, `ends` (B,). `heights` (B · cells,) is the lowest hit per
+    cell, `NO_HIT` where none."""
+
+    coords: tuple
+    spoke: jax.Array
+    r: jax.Array
+    z: jax.Array
+    hit: jax.Array
+    cell: jax.Array
+    ends: jax.Array
+    heights: jax.Array
+
+
+def _spokes(gripper: Gripper, dtype) -> tuple[jax.Array, jax.Array]:
+    angles = pad_layout(gripper).spoke_angles
+    return jnp.asarray(np.cos(angles), dtype), jnp.asarray(np.sin(angles), dtype)
+
+
+def _footprint(mesh: Mesh, centers, frames, gripper: Gripper, settings: Settings) -> _Footprint:
+    """Step 1 (culling): the faces near each pad (`cull_faces`), moved into GCS, and which of them
+    can be a first hit: turned towards the rays (clockwise seen from +z), within the band and the
+    footprint. The lists are integer bookkeeping: built without gradients."""
     h, r_g = gripper.band_height, gripper.pad_radius
-    step = profile_spacing(gripper)
-    dtype = mesh.triangles.dtype
-    b = centers.shape[0]
-    cos = jnp.asarray(np.cos(layout.spoke_angles), dtype)
-    sin = jnp.asarray(np.sin(layout.spoke_angles), dtype)
-    clusters, grasp, listed, cluster_ends = cull_faces(
+    clusters, grasp, listed, ends = cull_faces(
         mesh, centers, frames, gripper, settings.max_clusters
     )
-    # The lists are integer bookkeeping: built without gradients, which reach only the heights.
-    fixed = jax.lax.stop_gradient((centers, frames))
+    centers, frames = jax.lax.stop_gradient((centers, frames))
     rows = mesh.triangles.reshape(-1, CLUSTER_SIZE, 9)[clusters]  # a cluster's 16 faces as a row
-    ax, ay, az, bx, by, bz, cx, cy, cz = _rows_in_gcs(rows, fixed[0][grasp], fixed[1][grasp])
+    ax, ay, az, bx, by, bz, cx, cy, cz = _rows_in_gcs(rows, centers[grasp], frames[grasp])
     ids = clusters[:, None] * CLUSTER_SIZE + jnp.arange(CLUSTER_SIZE, dtype=clusters.dtype)
     valid = mesh.valid[ids] & listed[:, None]
-
-    # Faces: turned towards the rays (clockwise seen from +z), within the band and the footprint.
     gx, gy = (ax + bx + cx) / 3, (ay + by + cy) / 3
     radius = jnp.sqrt(
         jnp.maximum(
@@ -350,10 +391,21 @@ def surface_profiles(
         & (jnp.maximum(jnp.maximum(az, bz), cz) >= -h)
         & (distance <= r_g + radius)
     )
-    # The spokes a face crosses: the arc of its vertices' angles seen from the pad centre (less
-    # than π, as the face misses the centre), or every spoke when its circle holds the centre.
-    # Vertex angles are taken relative to the centroid's as tan⁻¹(cross/dot) ≤ |cross/dot|: the
-    # ratio alone bounds the arc from outside, and a face wider than ±63° takes every spoke.
+    xy = (ax, ay, bx, by, cx, cy)
+    return _Footprint(xy, (gx, gy), radius, distance, ids, grasp, usable, ends)
+
+
+def _spoke_ranges(footprint: _Footprint, n_spokes: int) -> tuple[jax.Array, jax.Array]:
+    """The spokes each face crosses, (K, 16) each: the first, and how many (in turn, mod n_spokes).
+
+    The arc of its vertices' angles seen from the pad centre (less than π, as the face misses the
+    centre), or every spoke when its circle holds the centre. Vertex angles are taken relative to
+    the centroid's as tan⁻¹(cross/dot) ≤ |cross/dot|: the ratio alone bounds the arc from outside,
+    and a face wider than ±63° takes every spoke.
+    """
+    ax, ay, bx, by, cx, cy = footprint.xy
+    gx, gy = footprint.centroid
+    radius, distance = footprint.radius, footprint.distance
     spoke_step = 2 * math.pi / n_spokes
     mid = _atan2(gy, gx)
     ratios = []
@@ -371,52 +423,69 @@ def surface_profiles(
     n_crossed = jnp.where(
         around, n_spokes, jnp.clip(last.astype(jnp.int32) - first + 1, 0, n_spokes)
     )
-    first = first % n_spokes
+    return first % n_spokes, n_crossed
+
+
+def _crossings(mesh, footprint: _Footprint, fixed, gripper, settings, b: int) -> _Crossings:
+    """Step 2's lists: each usable face's crossings of the spokes it may cross, in one list of
+    `max_crossings` per grasp, and the spoke's segment t·u, t ∈ [0, r_G], clipped by the face's
+    three edges (an edge (s → e) keeps cross(e − s, t·u − s) ≤ tol, clockwise, tol well outside
+    the exact test's); then the profile samples inside each. `fixed`: the (centers, frames)
+    without gradients."""
+    n_spokes = pad_layout(gripper).n_spokes
+    n_profile = len(profile_radii(gripper))
+    step = profile_spacing(gripper)
+    first, n_crossed = _spoke_ranges(footprint, n_spokes)
     face, first, rank, crossing, running = _expand(
-        jnp.where(usable, n_crossed, 0).reshape(-1),
+        jnp.where(footprint.usable, n_crossed, 0).reshape(-1),
         b * settings.max_crossings,
         first.reshape(-1),
         (n_spokes - 1).bit_length(),
     )
-    crossing_ends = _upto(running, CLUSTER_SIZE * cluster_ends)  # after each grasp's faces
-
-    # Crossings: the spoke's segment t·u, t ∈ [0, r_G], clipped by the face's three edges; an edge
-    # (s → e) keeps cross(e − s, t·u − s) ≤ tol (clockwise), tol well outside the exact test's.
     spoke = (first + rank) % n_spokes
+    cos, sin = _spokes(gripper, mesh.triangles.dtype)
     ux, uy = cos[spoke], sin[spoke]
-    face_ids, grasp = ids.reshape(-1)[face], grasp[face // CLUSTER_SIZE]
+    face_ids, grasp = footprint.ids.reshape(-1)[face], footprint.grasp[face // CLUSTER_SIZE]
     ax, ay, _, bx, by, _, cx, cy, _ = _faces_in_gcs(
         mesh.triangles, face_ids, fixed[0][grasp], fixed[1][grasp]
     )
-    corners = [(ax, ay), (bx, by), (cx, cy)]
     tol = 1e-4 * jnp.abs(_cross2(bx - ax, by - ay, cx - ax, cy - ay))
-    t_min, t_max, outside = _clip_spoke(corners, ux, uy, r_g, tol)
+    t_min, t_max, outside = _clip_spoke(
+        [(ax, ay), (bx, by), (cx, cy)], ux, uy, gripper.pad_radius, tol
+    )
     empty = ~crossing | outside
-    faces_along = FacesAlong(
+    faces = FacesAlong(
         spoke=spoke,
         entry=jnp.where(empty | (t_max <= t_min), NO_HIT, t_min),
         exit=t_max,
         face=face_ids,
         grasp=grasp,
-        ends=crossing_ends,
+        ends=_upto(running, CLUSTER_SIZE * footprint.ends),  # after each grasp's faces
         triangles=mesh.triangles,
         centers=fixed[0],
         frames=fixed[1],
     )
     lo = jnp.maximum(jnp.ceil(t_min / step - 1e-3), 0).astype(jnp.int32)
     hi = jnp.minimum(jnp.floor(t_max / step + 1e-3), n_profile - 1).astype(jnp.int32)
-    n_inside = jnp.where(empty, 0, jnp.maximum(hi - lo + 1, 0))
-    pair, _, rank, sampled, running = _expand(n_inside, b * settings.max_samples)
-    sample_ends = _upto(running, crossing_ends)
+    return _Crossings(faces, lo, hi, jnp.where(empty, 0, jnp.maximum(hi - lo + 1, 0)))
 
-    # (face, sample) pairs: the exact test of `vertical_ray_heights`, then the lowest hit per sample.
-    spoke, sample = spoke[pair], lo[pair] + rank
+
+def _ray_test(mesh, crossings: _Crossings, centers, frames, gripper, settings, b: int) -> _Hits:
+    """Step 2's rays: the (face, sample) pairs, in one list of `max_samples` per grasp, each with
+    the exact test of `geometry.vertical_ray_heights`; the lowest hit per sample (a scatter-min).
+    Heights take their gradients from `centers` (B, 3) and `frames` (B, 3, 3) through the faces."""
+    layout = pad_layout(gripper)
+    n_spokes, n_profile = layout.n_spokes, len(layout.profile_radii)
+    h, dtype = gripper.band_height, mesh.triangles.dtype
+    faces = crossings.faces
+    pair, _, rank, sampled, running = _expand(crossings.count, b * settings.max_samples)
+    spoke, sample = faces.spoke[pair], crossings.lo[pair] + rank
     r = jnp.asarray(profile_radii(gripper), dtype)[sample]
+    cos, sin = _spokes(gripper, dtype)
     px, py = r * cos[spoke], r * sin[spoke]
-    grasp = grasp[pair]
-    a_x, a_y, a_z, b_x, b_y, b_z, c_x, c_y, c_z = _faces_in_gcs(
-        mesh.triangles, face_ids[pair], centers[grasp], frames[grasp]
-    )
+    grasp = faces.grasp[pair]
+    coords = _faces_in_gcs(mesh.triangles, faces.face[pair], centers[grasp], frames[grasp])
+    a_x, a_y, a_z, b_x, b_y, b_z, c_x, c_y, c_z = coords
     twice_area = _cross2(b_x - a_x, b_y - a_y, c_x - a_x, c_y - a_y)
     inv = 1.0 / jnp.where(sampled & (twice_area < 0), twice_area, -1.0)
     wa = _cross2(b_x - px, b_y - py, c_x - px, c_y - py) * inv
@@ -429,31 +498,57 @@ def surface_profiles(
     cell = jnp.where(hit, spoke * n_profile + sample + cells * grasp, b * cells)
     heights = jnp.full(b * cells, NO_HIT, dtype)
     heights = heights.at[cell].min(jnp.where(hit, z, NO_HIT), mode="drop")
+    return _Hits(coords, spoke, r, z, hit, cell, _upto(running, faces.ends), heights)
 
-    # The slope along the spoke, dz/dr, of the face(s) that gave each sample its height (both
-    # faces where a sample lies on their shared edge), for the cliff test of `walk_spokes`.
-    # Bookkeeping for a boolean test: no gradients.
-    a_x, a_y, a_z, b_x, b_y, b_z, c_x, c_y, c_z, z = jax.lax.stop_gradient(
-        (a_x, a_y, a_z, b_x, b_y, b_z, c_x, c_y, c_z, z)
-    )
-    coords = (a_x, a_y, a_z, b_x, b_y, b_z, c_x, c_y, c_z)
-    _, _, slope = _gradient_along(coords, cos[spoke], sin[spoke])
-    lowest = hit & (z == jax.lax.stop_gradient(heights)[cell])
-    winner = jnp.where(lowest, cell, b * cells)
-    # Where each face enters and leaves the spoke (the crossings' clip, exact), around the sample.
-    corners = [(a_x, a_y), (b_x, b_y), (c_x, c_y)]
-    entry, exit_, _ = _clip_spoke(corners, cos[spoke], sin[spoke], r_g)
-    entry, exit_ = jnp.minimum(entry, r), jnp.maximum(exit_, r)
+
+def _hit_faces(hits: _Hits, gripper: Gripper) -> tuple[jax.Array, ...]:
+    """For each profile cell (B · cells,): the least and greatest slope dz/dr along the spoke of
+    the face(s) that gave it its height (both faces where a sample lies on their shared edge), for
+    the cliff test of `walk_spokes`, and the farthest exit and nearest entry of those faces along
+    the spoke (the crossings' clip, exact), around the sample. Bookkeeping for a boolean test: no
+    gradients. Cells without a hit read `_MAX_SLOPE` (an entry and exit no surface has)."""
+    coords, z = jax.lax.stop_gradient((hits.coords, hits.z))
+    cos, sin = _spokes(gripper, z.dtype)
+    ux, uy = cos[hits.spoke], sin[hits.spoke]
+    _, _, slope = _gradient_along(coords, ux, uy)
+    n_cells = hits.heights.shape[0]
+    lowest = hits.hit & (z == jax.lax.stop_gradient(hits.heights)[hits.cell])
+    winner = jnp.where(lowest, hits.cell, n_cells)
+    a_x, a_y, _, b_x, b_y, _, c_x, c_y, _ = coords
+    entry, exit_, _ = _clip_spoke([(a_x, a_y), (b_x, b_y), (c_x, c_y)], ux, uy, gripper.pad_radius)
+    entry, exit_ = jnp.minimum(entry, hits.r), jnp.maximum(exit_, hits.r)
     # One scatter of (slope, −slope, −exit, entry): least and greatest slope, farthest exit,
-    # nearest entry (no hit: the fill, an entry and exit no surface has).
-    columns = (slope, -slope, -exit_, entry)
-    bounds = jnp.full((b * cells, 4), _MAX_SLOPE, dtype)
-    bounds = bounds.at[winner].min(jnp.stack(columns, 1), mode="drop")
-    slope_min, slope_max, exits, entries = bounds[:, 0], -bounds[:, 1], -bounds[:, 2], bounds[:, 3]
-    shape = (b, n_spokes, n_profile)
-    heights = heights.reshape(shape)
-    ends = jnp.stack([cluster_ends, crossing_ends, sample_ends], axis=1)
-    sizes = jnp.array([len(clusters), len(face_ids), len(pair)], jnp.int32)
+    # nearest entry.
+    bounds = jnp.full((n_cells, 4), _MAX_SLOPE, z.dtype)
+    bounds = bounds.at[winner].min(jnp.stack((slope, -slope, -exit_, entry), 1), mode="drop")
+    return bounds[:, 0], -bounds[:, 1], -bounds[:, 2], bounds[:, 3]
+
+
+def surface_profiles(
+    mesh: Mesh,
+    centers: jax.Array,
+    frames: jax.Array,
+    gripper: Gripper,
+    settings: Settings,
+) -> SurfaceProfiles:
+    """The surface profiles along every spoke for grasps at `centers` (B, 3) with `frames`
+    (B, 3, 3) (rows: GCS axes), at the list sizes of `settings` (each list holds its limit times
+    B, shared by the batch): culling (`_footprint`), the crossings of faces and spokes
+    (`_crossings`), the rays (`_ray_test`) and the hit faces' slopes and extent (`_hit_faces`)."""
+    settings = settings.for_mesh(mesh)
+    layout = pad_layout(gripper)
+    b = centers.shape[0]
+    fixed = jax.lax.stop_gradient((centers, frames))
+    footprint = _footprint(mesh, centers, frames, gripper, settings)
+    crossings = _crossings(mesh, footprint, fixed, gripper, settings, b)
+    hits = _ray_test(mesh, crossings, centers, frames, gripper, settings, b)
+    slope_min, slope_max, exits, entries = _hit_faces(hits, gripper)
+    shape = (b, layout.n_spokes, len(layout.profile_radii))
+    heights = hits.heights.reshape(shape)
+    ends = jnp.stack([footprint.ends, crossings.faces.ends, hits.ends], axis=1)
+    sizes = jnp.array(
+        [footprint.ids.shape[0], len(crossings.faces.face), len(hits.cell)], jnp.int32
+    )
     return SurfaceProfiles(
         heights=heights,
         hits=heights < NO_HIT,
@@ -461,7 +556,7 @@ def surface_profiles(
         slope_max=slope_max.reshape(shape),
         exits=exits.reshape(shape),
         entries=entries.reshape(shape),
-        faces=faces_along,
+        faces=crossings.faces,
         demand=jnp.diff(ends, axis=0, prepend=0),
         overflow=jnp.any(ends > sizes, axis=1),
     )
@@ -641,39 +736,115 @@ def follow_faces(
     return *_walk_faces(listed, start, height, limit, band, jump, going, hops), dropped
 
 
-def walk_spokes(
-    profiles: SurfaceProfiles, gripper: Gripper
-) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-    """Place the rings on each spoke's profile by arc length (restrictions (2)–(7), see module doc),
-    for a batch of grasps.
+def _at(x: jax.Array, k: jax.Array) -> jax.Array:
+    return jnp.take_along_axis(x, k, axis=-1)
 
-    Returns ring radii and heights (B, n_spokes, n_rings) [m], their contact flags, and (B,)
-    whether the walk past the last samples overflowed its list (see `follow_faces`).
-    """
-    step = profile_spacing(gripper)
+
+def _take(x: jax.Array, k: jax.Array) -> jax.Array:
+    return _at(x, k)[..., 0]
+
+
+@struct.dataclass
+class _Bridged:
+    """The profiles with the scan's cracks bridged (`_bridge_cracks`), (B, S, P) each: heights,
+    hits and slopes as in `SurfaceProfiles`; `crack` the samples bridged, `maybe` those of them
+    whose hit faces lie farther apart than `_CRACK` (walked later); `next_hit` the index of the
+    next sample with a hit of its own (P where there is none)."""
+
+    heights: jax.Array
+    hits: jax.Array
+    slope_min: jax.Array
+    slope_max: jax.Array
+    crack: jax.Array
+    maybe: jax.Array
+    next_hit: jax.Array
+
+
+@struct.dataclass
+class _Segments:
+    """Where the surface runs between two samples (`_face_points`), (B, S, P − 1) each: the point
+    `out` [m] where the face hit at a sample leaves the spoke, the point `into` where the next
+    sample's face enters it, their heights `h_out`, `h_into`, and the segment's first sample's
+    height `h_a`; `single` (B, S, P), a sample's hit is one face's (not an edge's, not a
+    crack's)."""
+
+    single: jax.Array
+    h_a: jax.Array
+    out: jax.Array
+    into: jax.Array
+    h_out: jax.Array
+    h_into: jax.Array
+
+
+@struct.dataclass
+class _Cliffs:
+    """The cliff test (`_cliff_test`): `in_band` (B, S, P); per segment (B, S, P − 1) whether it
+    is `smooth`, and the doubtful ones: `passing` (passed by the slopes' allowance, or a possible
+    hole) and `failing` (failed across faces no sample saw, or a fold, or a doubtful miss)."""
+
+    in_band: jax.Array
+    smooth: jax.Array
+    passing: jax.Array
+    failing: jax.Array
+
+
+@struct.dataclass
+class _Run:
+    """Contact along each spoke before the walks (`_contact_run`): `on_surface` (B, S, P) and, for
+    the first failing and the first passing step of each spoke, (first, next, some): the step's
+    first sample (B, S, 1), the next sample with a hit after it (B, S, 1), and whether the spoke
+    has such a step (B, S)."""
+
+    on_surface: jax.Array
+    steps: tuple
+
+
+@struct.dataclass
+class _End:
+    """Contact after the walks (`_walk_end`), (B, S, P) each: `radii` and `heights` of the profile
+    points, the point at index n_on moved to where the end walk stopped (`at_end`), `on_surface`;
+    `walked` (B, S) the arc length of that walk."""
+
+    radii: jax.Array
+    heights: jax.Array
+    on_surface: jax.Array
+    at_end: jax.Array
+    walked: jax.Array
+
+
+@struct.dataclass
+class _Dense:
+    """The densified profile (`_arc_lengths`), three points a segment, (B, S, 3P − 2) each: radii,
+    heights (0 beyond contact), on_surface, and the arc length at each point; `segment`
+    (B, S, 3P − 3) the pieces' lengths; `reach` (B, S) the arc length contact goes to (−1: none)."""
+
+    radii: jax.Array
+    heights: jax.Array
+    arc: jax.Array
+    segment: jax.Array
+    reach: jax.Array
+
+
+def _bridge_cracks(profiles: SurfaceProfiles, gripper: Gripper) -> _Bridged:
+    """Cracks: samples that miss between two hit faces less than `_CRACK` apart along the spoke
+    (the gap measured from face to face, not between samples, so the same at every δ), across
+    which the profile is smooth (the cliff test, over the gap), are bridged by the chord; so are
+    those between faces farther apart, where a walk across the faces between shows that no gap
+    there is wider than a crack (`maybe`, walked by `_walk_doubtful`)."""
     heights, hits = profiles.heights, profiles.hits
-    slope_min, slope_max = profiles.slope_min, profiles.slope_max
     n_profile = heights.shape[-1]
     rest = jnp.asarray(profile_radii(gripper), heights.dtype)
     tol = gripper.link_step
-    at = lambda x, k: jnp.take_along_axis(x, k, axis=-1)  # noqa: E731
-    take = lambda x, k: at(x, k)[..., 0]  # noqa: E731
-
-    # Cracks: samples that miss between two hit faces less than `_CRACK` apart along the spoke
-    # (the gap measured from face to face, not between samples, so the same at every δ), across
-    # which the profile is smooth (the cliff test below, over the gap), are bridged by the chord;
-    # so are those between faces farther apart, where a walk across the faces between shows
-    # that no gap there is wider than a crack (`maybe`, walked below).
     index = jnp.arange(n_profile)
     prev_hit = jax.lax.associative_scan(jnp.maximum, jnp.where(hits, index, -1), axis=2)
     next_hit = jax.lax.associative_scan(
         jnp.minimum, jnp.where(hits, index, n_profile), axis=2, reverse=True
     )
     kb, ka = jnp.maximum(prev_hit, 0), jnp.minimum(next_hit, n_profile - 1)
-    h_b = at(heights, kb)
-    rise, span = at(heights, ka) - h_b, rest[ka] - rest[kb]
-    lo = jnp.minimum(at(slope_min, kb), at(slope_min, ka))
-    hi = jnp.maximum(at(slope_max, kb), at(slope_max, ka))
+    h_b = _at(heights, kb)
+    rise, span = _at(heights, ka) - h_b, rest[ka] - rest[kb]
+    lo = jnp.minimum(_at(profiles.slope_min, kb), _at(profiles.slope_min, ka))
+    hi = jnp.maximum(_at(profiles.slope_max, kb), _at(profiles.slope_max, ka))
     miss = (
         ~hits
         & (prev_hit >= 0)
@@ -682,23 +853,33 @@ def walk_spokes(
         & (rise <= span * hi + tol)
     )
     # Where the hit faces are farther apart than `_CRACK`, faces no sample hit may close the
-    # gap to less: bridged for now, and the faces are walked across it below (`maybe`).
-    certain = at(profiles.entries, ka) - at(profiles.exits, kb) <= _CRACK
+    # gap to less: bridged for now, and the faces are walked across it (`maybe`).
+    certain = _at(profiles.entries, ka) - _at(profiles.exits, kb) <= _CRACK
     crack = jax.lax.stop_gradient(miss)
-    maybe = jax.lax.stop_gradient(miss & ~certain)
     span = jnp.where(span > 0, span, 1.0)
-    heights = jnp.where(crack, h_b + (rest - rest[kb]) / span * rise, heights)
-    hits = hits | crack
     chord = jax.lax.stop_gradient(rise / span)
-    slope_min = jnp.where(crack, jnp.minimum(lo, chord), slope_min)
-    slope_max = jnp.where(crack, jnp.maximum(hi, chord), slope_max)
+    return _Bridged(
+        heights=jnp.where(crack, h_b + (rest - rest[kb]) / span * rise, heights),
+        hits=hits | crack,
+        slope_min=jnp.where(crack, jnp.minimum(lo, chord), profiles.slope_min),
+        slope_max=jnp.where(crack, jnp.maximum(hi, chord), profiles.slope_max),
+        crack=crack,
+        maybe=jax.lax.stop_gradient(miss & ~certain),
+        next_hit=next_hit,
+    )
 
-    # Between two samples the surface is not the chord: the face hit at the one sample goes on
-    # to where it leaves the spoke (`out`), the face hit at the next one starts where it enters
-    # (`into`), and between those two points lie the faces no sample hit (none where the two
-    # faces meet or overlap, `into` = `out`). Where a sample lies on an edge between faces (two
-    # slopes) or bridges a crack, its side of the segment is the chord.
-    single = jax.lax.stop_gradient(profiles.hits & (slope_min == slope_max) & ~crack)
+
+def _face_points(profiles: SurfaceProfiles, bridged: _Bridged, gripper: Gripper) -> _Segments:
+    """Between two samples the surface is not the chord: the face hit at the one sample goes on
+    to where it leaves the spoke (`out`), the face hit at the next one starts where it enters
+    (`into`), and between those two points lie the faces no sample hit (none where the two faces
+    meet or overlap, `into` = `out`). Where a sample lies on an edge between faces (two slopes)
+    or bridges a crack, its side of the segment is the chord."""
+    heights, slope_min = bridged.heights, bridged.slope_min
+    rest = jnp.asarray(profile_radii(gripper), heights.dtype)
+    single = jax.lax.stop_gradient(
+        profiles.hits & (slope_min == bridged.slope_max) & ~bridged.crack
+    )
     r_a, r_b = rest[:-1], rest[1:]
     out = jnp.where(single[..., :-1], jnp.clip(profiles.exits[..., :-1], r_a, r_b), r_a)
     into = jnp.where(single[..., 1:], jnp.clip(profiles.entries[..., 1:], out, r_b), r_b)
@@ -711,118 +892,165 @@ def walk_spokes(
         h_a + t * (h_b - h_a) + jax.lax.stop_gradient(h - h_a - t * (h_b - h_a))
         for h, t in ((h_out, (out - r_a) / (r_b - r_a)), (h_into, (into - r_a) / (r_b - r_a)))
     )
+    return _Segments(single, h_a, out, into, h_out, h_into)
 
-    h0 = heights[..., :1]
-    in_band = hits & (jnp.abs(heights - h0) <= gripper.band_height)
-    # A cliff is a jump the surface's slopes do not explain: on a continuous profile the rise
-    # over the part no face was seen on, from `out` to `into`, is its length times a slope
-    # between the faces' slopes at its ends (the mean value theorem, where the slope changes
-    # monotonically between them), so only a jump of more than one link Δd (7) beyond that
-    # interval ends contact. Where the two faces meet the test is exactly "the profile jumps by
-    # more than Δd", at any δ; elsewhere it tends to that as δ shrinks.
-    rise = h_into - h_out
-    gap = into - out
+
+def _cliff_test(profiles, bridged: _Bridged, segments: _Segments, gripper: Gripper) -> _Cliffs:
+    """A cliff is a jump the surface's slopes do not explain: on a continuous profile the rise
+    over the part no face was seen on, from `out` to `into`, is its length times a slope between
+    the faces' slopes at its ends (the mean value theorem, where the slope changes monotonically
+    between them), so only a jump of more than one link Δd (7) beyond that interval ends contact.
+    Where the two faces meet the test is exactly "the profile jumps by more than Δd", at any δ;
+    elsewhere it tends to that as δ shrinks.
+
+    Where the test's answer rests on faces no sample saw, the faces are walked from the one sample
+    to the next (`_walk_doubtful`): the surface is continuous there exactly when the walk gets
+    there. Two kinds of step, the first of each on a spoke: one the test passes only by the
+    slopes' allowance (faces unseen between, and more rise than Δd) or, on a spoke without such a
+    step, across an unseen part longer than a crack (a hole may hide there), and one it fails
+    across unseen faces or across faces that overlap along the spoke (a fold: near its entry the
+    next sample's face is hidden under this one's), or a miss whose hit faces lie farther apart
+    than a crack (`maybe`: faces no sample hit may close the gap; the walk goes on to the next
+    hit). A hole is checked only on spokes without a step that passes by the allowance (a wall
+    found unseen between two samples matters more than a hole between faces of a smooth top).
+    """
+    step, tol = profile_spacing(gripper), gripper.link_step
+    heights, slope_min, slope_max = bridged.heights, bridged.slope_min, bridged.slope_max
+    in_band = bridged.hits & (jnp.abs(heights - heights[..., :1]) <= gripper.band_height)
+    rise = segments.h_into - segments.h_out
+    gap = segments.into - segments.out
     low = gap * jnp.minimum(slope_min[..., :-1], slope_min[..., 1:])
     high = gap * jnp.maximum(slope_max[..., :-1], slope_max[..., 1:])
     smooth = (rise >= low - tol) & (rise <= high + tol)
-    # Where the test's answer rests on faces no sample saw, the faces are walked from the one
-    # sample to the next (`follow_faces`): the surface is continuous there exactly when the walk
-    # gets there. Two kinds of step, the first of each on a spoke: one the test passes only by
-    # the slopes' allowance (faces unseen between, and more rise than Δd) or, on a spoke without
-    # such a step, across an unseen part longer than a crack (a hole may hide there), and one it
-    # fails across unseen faces or across faces that overlap along the spoke (a fold: near its
-    # entry the next sample's face is hidden under this one's), or a miss whose hit faces lie
-    # farther apart than a crack (`maybe`: faces no sample hit may close the gap; the walk goes
-    # on to the next hit). These walks take a face that enters in front of the one they follow:
-    # a sliver there (the YCB mug's side) is what a finer profile stops at.
     seen = profiles.hits & in_band
-    into_miss = seen[..., :-1] & maybe[..., 1:]
+    into_miss = seen[..., :-1] & bridged.maybe[..., 1:]
     seen = seen[..., :-1] & seen[..., 1:]
     unseen = gap > 1e-3 * step
+    single = segments.single
     allowed = smooth & unseen & (jnp.abs(rise) > tol) & single[..., :-1] & single[..., 1:]
-    # A hole is checked only on spokes without a step that passes by the allowance (a wall
-    # found unseen between two samples matters more than a hole between faces of a smooth top).
     allowed, hole = seen & allowed, seen & smooth & (gap > _CRACK)
     passing = jnp.where(jnp.any(allowed, axis=-1, keepdims=True), allowed, hole)
     folded = profiles.entries[..., 1:] < profiles.exits[..., :-1] - 1e-3 * step
     failing = (seen & ~smooth & (unseen | folded)) | into_miss
-    target = jnp.minimum(next_hit, n_profile - 1)  # the next sample with a hit of its own
+    return _Cliffs(in_band, smooth, passing, failing)
+
+
+def _contact_run(bridged: _Bridged, cliffs: _Cliffs) -> _Run:
+    """Contact as far as it would go were the first doubtful steps smooth (where the end walk
+    may start); a gap that may be a crack is bridged only where it is walked."""
+    n_profile = bridged.heights.shape[-1]
+    index = jnp.arange(n_profile)
+    target = jnp.minimum(bridged.next_hit, n_profile - 1)  # the next sample with a hit of its own
 
     def first_step(doubtful):
         doubtful = jax.lax.stop_gradient(doubtful)
         first = jnp.argmax(doubtful, axis=-1)[..., None]
-        nxt = at(target, jnp.minimum(first + 1, n_profile - 1))
+        nxt = _at(target, jnp.minimum(first + 1, n_profile - 1))
         return first, nxt, jnp.any(doubtful, axis=-1)
 
-    steps = [first_step(failing), first_step(passing)]
-    # Contact as far as it would go were those steps smooth (where the end walk may start); a gap
-    # that may be a crack is bridged only where it is walked.
+    steps = (first_step(cliffs.failing), first_step(cliffs.passing))
     first, nxt, some = steps[0]
-    bridged = smooth | (some[..., None] & (index[:-1] == first))
-    bridgeable = jnp.concatenate([jnp.ones_like(h0, bool), bridged], axis=-1)
+    bridged_steps = cliffs.smooth | (some[..., None] & (index[:-1] == first))
+    start = jnp.ones_like(bridged.heights[..., :1], bool)
+    bridgeable = jnp.concatenate([start, bridged_steps], axis=-1)
     walked_gap = some[..., None] & (index > first) & (index < nxt)
-    bridgeable = bridgeable & ~(maybe & ~walked_gap)
-    on_surface = jnp.cumprod(in_band & bridgeable, axis=-1).astype(bool)
+    bridgeable = bridgeable & ~(bridged.maybe & ~walked_gap)
+    on_surface = jnp.cumprod(cliffs.in_band & bridgeable, axis=-1).astype(bool)
+    return _Run(on_surface, steps)
 
-    # Between the last sample in contact, k, and the next one the surface goes on: to a box's
-    # edge, up a sphere's or a cylinder's side to its silhouette (the arc to there grows like
-    # √(δR), so cutting contact at the sample would converge only as √δ), to a step or out of
-    # the band. Contact follows the hit faces themselves there (`follow_faces`), as far as the
-    # next sample, where that sample misses the surface or meets it farther from the pad (a
-    # nearer surface there may cover the faces, and stays a cliff at the sample): one more
-    # profile point, reached along the faces' polyline, whose arc length is walked exactly.
-    # The faces all walks may meet are listed once: those of the doubtful steps' segments, and
-    # of the segment after the last sample in contact (k = a step's start, where it breaks).
+
+def _walk_doubtful(profiles, bridged: _Bridged, run: _Run, gripper: Gripper):
+    """The walks across the doubtful steps (`_cliff_test`): contact ends after a step whose walk
+    does not reach the next sample's hit. The faces all walks may meet, these and the end walk's
+    (`_walk_end`), are listed once: those of the doubtful steps' segments, and of the segment after
+    the last sample in contact (a step's start, where it breaks). Returns on_surface (B, S, P),
+    that list, (B,) whether it overflowed, and the band's z bounds (B, S) each."""
+    step, tol = profile_spacing(gripper), gripper.link_step
+    heights = bridged.heights
+    n_profile = heights.shape[-1]
+    index = jnp.arange(n_profile)
+    rest = jnp.asarray(profile_radii(gripper), heights.dtype)
     segments = [
         jax.lax.stop_gradient(
-            (rest[first[..., 0]], take(heights, first), rest[nxt[..., 0]], take(heights, nxt))
+            (rest[first[..., 0]], _take(heights, first), rest[nxt[..., 0]], _take(heights, nxt))
         )
-        for first, nxt, _ in steps
+        for first, nxt, _ in run.steps
     ]
-    n_seen = jnp.sum(on_surface, axis=-1)
+    n_seen = jnp.sum(run.on_surface, axis=-1)
     k_seen = jnp.maximum(n_seen - 1, 0)
     spans = [
-        (r_from, r_next, some) for (r_from, _, r_next, _), (_, _, some) in zip(segments, steps)
+        (r_from, r_next, some) for (r_from, _, r_next, _), (_, _, some) in zip(segments, run.steps)
     ]
     spans.append((rest[k_seen], rest[k_seen] + step, (n_seen >= 1) & (n_seen < n_profile)))
     listed, dropped = _faces_ahead(profiles.faces, jax.lax.stop_gradient(spans))
-    band = jax.lax.stop_gradient(
-        (h0[..., 0] - gripper.band_height, h0[..., 0] + gripper.band_height)
-    )
-    for (r_from, h_from, r_next, h_next), (first, _, some) in zip(segments, steps):
+    h0 = heights[..., 0]
+    band = jax.lax.stop_gradient((h0 - gripper.band_height, h0 + gripper.band_height))
+    on_surface = run.on_surface
+    for (r_from, h_from, r_next, h_next), (first, _, some) in zip(segments, run.steps):
         r_to, z_to, _ = _walk_faces(listed, r_from, h_from, r_next, band, tol, some, _HOPS)
         broken = some & ((r_to < r_next - 1e-6) | (jnp.abs(z_to - h_next) > tol))
         on_surface = on_surface & ~(broken[..., None] & (index > first))
+    return on_surface, listed, dropped, band
 
+
+def _walk_end(bridged: _Bridged, on_surface, listed, band, gripper: Gripper) -> _End:
+    """Between the last sample in contact, k, and the next one the surface goes on: to a box's
+    edge, up a sphere's or a cylinder's side to its silhouette (the arc to there grows like
+    √(δR), so cutting contact at the sample would converge only as √δ), to a step or out of the
+    band. Contact follows the hit faces themselves there (`follow_faces`), as far as the next
+    sample, where that sample misses the surface or meets it farther from the pad (a nearer
+    surface there may cover the faces, and stays a cliff at the sample): one more profile point,
+    reached along the faces' polyline, whose arc length is walked exactly."""
+    step = profile_spacing(gripper)
+    heights = bridged.heights
+    n_profile = heights.shape[-1]
+    index = jnp.arange(n_profile)
+    rest = jnp.asarray(profile_radii(gripper), heights.dtype)
     n_on = jnp.sum(on_surface, axis=-1)
     k = jnp.maximum(n_on - 1, 0)[..., None]
     after = jnp.minimum(n_on, n_profile - 1)[..., None]
-    h_k, r_k = take(heights, k), rest[k[..., 0]]
-    behind = ~take(hits & ~maybe, after) | (take(heights, after) > h_k)  # `maybe`: a miss
+    h_k, r_k = _take(heights, k), rest[k[..., 0]]
+    behind = ~_take(bridged.hits & ~bridged.maybe, after) | (_take(heights, after) > h_k)
     going = jax.lax.stop_gradient((n_on >= 1) & (n_on < n_profile) & behind)
     r_start, h_start = jax.lax.stop_gradient((r_k, h_k))
     # Not looking for faces in front of the one followed: on the bench meshes where that moved
     # the doubtful steps' verdicts (mug, potted meat can, bleach cleanser, power drill) it left
     # this walk's p95 |Δq| as it was, and cost 8% of the throughput.
     r_end, h_end, walked = _walk_faces(
-        listed, r_start, h_start, r_start + step, band, tol, going, _HOPS, fronts=False
+        listed,
+        r_start,
+        h_start,
+        r_start + step,
+        band,
+        gripper.link_step,
+        going,
+        _HOPS,
+        fronts=False,
     )
     ends = going & (r_end > r_start + 1e-3 * step)
     at_end = ends[..., None] & (index == n_on[..., None])
-    radii = jnp.where(at_end, r_end[..., None], rest)
-    heights = jnp.where(at_end, (h_k + (h_end - h_start))[..., None], heights)
-    on_surface = on_surface | at_end
-
-    # The profile goes through both face points (exact where at most three faces cross the
-    # segment), so its arc length, where the rings go, converges as δ → 0 on a rough scan too: a
-    # chord cuts across the facets, and the rings would sit up to a fraction of a millimetre
-    # farther out at a coarser δ. The last segment is walked by `follow_faces` instead.
-    inner = ~at_end[..., 1:]
-    out, h_out = jnp.where(inner, out, r_a), jnp.where(inner, h_out, h_a)
-    into, h_into = (
-        jnp.where(inner, into, radii[..., 1:]),
-        jnp.where(inner, h_into, heights[..., 1:]),
+    return _End(
+        radii=jnp.where(at_end, r_end[..., None], rest),
+        heights=jnp.where(at_end, (h_k + (h_end - h_start))[..., None], heights),
+        on_surface=on_surface | at_end,
+        at_end=at_end,
+        walked=walked,
     )
+
+
+def _arc_lengths(bridged: _Bridged, segments: _Segments, end: _End, gripper: Gripper) -> _Dense:
+    """The profile through both face points of each segment (exact where at most three faces
+    cross it), so its arc length, where the rings go, converges as δ → 0 on a rough scan too: a
+    chord cuts across the facets, and the rings would sit up to a fraction of a millimetre
+    farther out at a coarser δ. The last segment is walked by `follow_faces` instead."""
+    rest = jnp.asarray(profile_radii(gripper), bridged.heights.dtype)
+    r_a, h_a = rest[:-1], segments.h_a
+    at_end, radii, heights, on_surface = end.at_end, end.radii, end.heights, end.on_surface
+    inner = ~at_end[..., 1:]
+    out = jnp.where(inner, segments.out, r_a)
+    h_out = jnp.where(inner, segments.h_out, h_a)
+    into = jnp.where(inner, segments.into, radii[..., 1:])
+    h_into = jnp.where(inner, segments.h_into, heights[..., 1:])
     both = on_surface[..., :-1] & on_surface[..., 1:]
 
     def dense(x, x_out, x_into):
@@ -836,7 +1064,6 @@ def walk_spokes(
     heights = dense(heights, h_out, h_into)
     on_surface = dense(on_surface, both, both)
     last_piece = dense(jnp.zeros_like(at_end), jnp.zeros_like(both), at_end[..., 1:])
-
     # Beyond the contact part the profile is meaningless: freeze it so lengths stay finite.
     clean = jnp.where(on_surface, heights, 0.0)
     clean_rise = jnp.where(on_surface[..., 1:], jnp.diff(clean, axis=-1), 0.0)
@@ -844,26 +1071,50 @@ def walk_spokes(
     # Pieces of no length (a sample's face reaches the next sample): no NaN through the root.
     segment = jnp.where(squared > 0, jnp.sqrt(jnp.where(squared > 0, squared, 1.0)), 0.0)
     # The last segment is the faces' polyline, not its chord.
-    segment = jnp.where(last_piece[..., 1:], walked[..., None], segment)
-    arc = jnp.concatenate([jnp.zeros_like(h0), jnp.cumsum(segment, axis=-1)], axis=-1)
+    segment = jnp.where(last_piece[..., 1:], end.walked[..., None], segment)
+    arc = jnp.concatenate([jnp.zeros_like(h_a[..., :1]), jnp.cumsum(segment, axis=-1)], axis=-1)
     reach = jnp.where(on_surface[..., 0], jnp.max(jnp.where(on_surface, arc, 0.0), axis=-1), -1.0)
+    return _Dense(radii, clean, arc, segment, reach)
 
+
+def _place_rings(dense: _Dense, gripper: Gripper) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Ring k at its arc length at rest on the densified profile: searchsorted(side="right") as a
+    count (13 × 76 compares per spoke vectorise, a search not), then linear interpolation inside
+    the segment found, each a flat gather. Returns radii, heights and contact (B, S, n_rings)."""
     rings = jnp.asarray(ring_arcs(gripper))
-
-    # searchsorted(side="right") as a count (13 × 76 compares per spoke vectorise, a search not),
-    # then linear interpolation inside the segment found, each a flat gather.
+    arc, radii, clean = dense.arc, dense.radii, dense.heights
     n_points = arc.shape[-1]
     j = jnp.sum(arc[..., None, :] <= rings[:, None], axis=-1) - 1
     j = jnp.clip(j, 0, n_points - 2) + n_points * jnp.arange(arc[..., 0].size).reshape(
         arc.shape[:-1] + (1,)
     )
     flat = lambda x: x.reshape(-1)[j]  # noqa: E731
-    length = jnp.concatenate([segment, jnp.ones_like(segment[..., :1])], axis=-1)
+    length = jnp.concatenate([dense.segment, jnp.ones_like(dense.segment[..., :1])], axis=-1)
     length = flat(length)
     frac = jnp.clip((rings - flat(arc)) / jnp.where(length > 0, length, 1.0), 0.0, 1.0)
     radius = flat(radii) + frac * (flat(jnp.roll(radii, -1, axis=-1)) - flat(radii))
     height = flat(clean) + frac * (flat(jnp.roll(clean, -1, axis=-1)) - flat(clean))
-    contact = rings <= reach[..., None] + 1e-3 * step
+    contact = rings <= dense.reach[..., None] + 1e-3 * profile_spacing(gripper)
+    return radius, height, contact
+
+
+def walk_spokes(
+    profiles: SurfaceProfiles, gripper: Gripper
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Place the rings on each spoke's profile by arc length (restrictions (2)–(7), see module doc),
+    for a batch of grasps: bridge the scan's cracks, find where the faces meet between samples,
+    test for cliffs, walk the faces across the doubtful steps and past the last sample in contact,
+    and place the rings by the arc length of the profile through those points.
+
+    Returns ring radii and heights (B, n_spokes, n_rings) [m], their contact flags, and (B,)
+    whether the walk past the last samples overflowed its list (see `follow_faces`).
+    """
+    bridged = _bridge_cracks(profiles, gripper)
+    segments = _face_points(profiles, bridged, gripper)
+    run = _contact_run(bridged, _cliff_test(profiles, bridged, segments, gripper))
+    on_surface, listed, dropped, band = _walk_doubtful(profiles, bridged, run, gripper)
+    end = _walk_end(bridged, on_surface, listed, band, gripper)
+    radius, height, contact = _place_rings(_arc_lengths(bridged, segments, end, gripper), gripper)
     return radius, height, contact, dropped
 
 
