@@ -29,7 +29,6 @@ from vacgrasp_jax.grasping.clutter_data import draw_order
 from vacgrasp_jax.grasping.collision import CollisionConfig, CollisionFilter
 from vacgrasp_jax.grasping.judge import JudgeWorld
 from vacgrasp_jax.grasping.loop import _attempt_seeds
-from vacgrasp_jax.grasping.observe import observe_scene, scene_faces
 from vacgrasp_jax.grasping.physics import Body, collision_shape
 from vacgrasp_jax.grasping.planning import plan_grasps
 from vacgrasp_jax.grasping.scenes import (
@@ -39,6 +38,7 @@ from vacgrasp_jax.grasping.scenes import (
     object_library,
     scene_library,
 )
+from vacgrasp_jax.grasping.view import observe_scene, scene_faces
 
 
 def _views(args):
@@ -91,7 +91,7 @@ def main() -> None:
             )
         )  # fmt: skip
         n = plan.n_valid
-        points = np.asarray(plan.points[:n], np.float64)
+        points = np.asarray(plan.centers[:n], np.float64)
         approaches = np.asarray(plan.approaches[:n], np.float64)
         approaches /= np.linalg.norm(approaches, axis=1, keepdims=True)
         truth = []

@@ -99,7 +99,7 @@ def main() -> None:
     for stage, values in stages.items():
         print(f"  {stage:11s} {1e3 * statistics.median(values):8.1f} ms")
     total = statistics.median(stages["total"])
-    print(f"{1 / total:.1f} plans/s; best q̂ of the first call {float(first.quality[0]):.3f}")
+    print(f"{1 / total:.1f} plans/s; best q̂ of the first call {float(first.scores[0]):.3f}")
 
 
 if __name__ == "__main__":

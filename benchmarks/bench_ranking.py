@@ -44,9 +44,9 @@ from scipy import ndimage, stats
 from vacgrasp_jax.grasping.collision import CollisionConfig
 from vacgrasp_jax.grasping.judge import JudgeConfig, JudgeWorld
 from vacgrasp_jax.grasping.loop import _attempt_seeds
-from vacgrasp_jax.grasping.observe import ViewConfig, observe_scene, scene_faces
 from vacgrasp_jax.grasping.policies import METHODS, RankedGrasps, collision_free, make_policy
 from vacgrasp_jax.grasping.scenes import load_scene, object_library, scene_library
+from vacgrasp_jax.grasping.view import ViewConfig, observe_scene, scene_faces
 from vacgrasp_jax.learn.checkpoint import QuarterTurns, load_model
 
 
@@ -138,10 +138,10 @@ def main(argv=None) -> int:
                     record.update(success=False, reason="no candidate")
                     records.append(record)
                     continue
-                outcome = world.judge(ranked.points[0], ranked.approaches[0])
+                outcome = world.judge(ranked.centers[0], ranked.approaches[0])
                 record.update(success=outcome.success, reason=outcome.reason, q=outcome.q)
                 record["tilt_deg"] = math.degrees(math.acos(min(1.0, -ranked.approaches[0, 2])))
-                oracle = world.oracle_quality(ranked.points, ranked.approaches).q
+                oracle = world.oracle_quality(ranked.centers, ranked.approaches).q
                 record["top10_sealable"] = float(np.mean(oracle[:10] > 0))
                 if len(oracle) > 2 and np.ptp(oracle) > 0 and np.ptp(ranked.scores) > 0:
                     record["spearman"] = float(stats.spearmanr(ranked.scores, oracle)[0])

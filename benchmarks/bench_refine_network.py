@@ -1,5 +1,5 @@
 """Does refinement through the network climb the true quality? q̂ and the simulator's q, before and
-after `grasping.refine.refine_with_network`, on settled clutter scenes.
+after `grasping.refine_network.refine_with_network`, on settled clutter scenes.
 
     python benchmarks/bench_refine_network.py [--objects FOLDER] [--levels 1 4 7] [--seeds 2]
                                               [--model gacnn] [--candidates 256] [--grasps 64]
@@ -30,10 +30,10 @@ import warnings
 import numpy as np
 
 from vacgrasp_jax.grasping.judge import JudgeWorld
-from vacgrasp_jax.grasping.observe import ViewConfig, observe_scene
 from vacgrasp_jax.grasping.planning import plan_grasps
-from vacgrasp_jax.grasping.refine import refine_with_network
+from vacgrasp_jax.grasping.refine_network import refine_with_network
 from vacgrasp_jax.grasping.scenes import SceneConfig, make_scene, object_library
+from vacgrasp_jax.grasping.view import ViewConfig, observe_scene
 from vacgrasp_jax.learn.checkpoint import load_model
 
 # (steps, learning rate, cone half-angle [deg]); a cone of 0.01° holds the approach fixed.
@@ -94,9 +94,9 @@ def main() -> None:
             n = min(plan.n_valid - 32, args.grasps)
             if n < 1:
                 continue
-            points = np.asarray(plan.points[32 : 32 + n])
+            points = np.asarray(plan.centers[32 : 32 + n])
             approaches = np.asarray(plan.approaches[32 : 32 + n])
-            q0 = world.oracle_quality(points, approaches).quality
+            q0 = world.oracle_quality(points, approaches).q_raw
             cases.append((view, world, points, approaches, q0))
     print(
         f"{len(cases)} scenes (levels {args.levels}, {args.seeds} seeds), model {args.model}, "
@@ -117,7 +117,7 @@ def main() -> None:
         for view, world, points, approaches, q0 in cases:
             start = time.perf_counter()
             result = refine_with_network(
-                refiner, view.depth, view.camera, points, approaches, camera_pose=view.pose,
+                view.depth, view.camera, refiner, points, approaches, camera_pose=view.pose,
                 steps=steps, learning_rate=lr, cone_angle=math.radians(cone), min_depth=0.5,
             )  # fmt: skip
             np.asarray(result.q_hat)
@@ -125,12 +125,12 @@ def main() -> None:
             q1 = world.oracle_quality(np.asarray(result.centers), np.asarray(result.approaches))
             moved = np.asarray(result.best_step) > 0
             gains_hat.extend(np.asarray(result.q_hat - result.q_hat_start)[moved])
-            gains.extend((q1.quality - q0)[moved])
+            gains.extend((q1.q_raw - q0)[moved])
             moved_all.extend(moved)
             rc, rd = random_moves(
                 points, approaches, np.asarray(result.centers), np.asarray(result.approaches), rng
             )
-            control.extend((world.oracle_quality(rc, rd).quality - q0)[moved])
+            control.extend((world.oracle_quality(rc, rd).q_raw - q0)[moved])
         gains, control = np.asarray(gains), np.asarray(control)
         print(
             f"{label:>12} {steps:>5} {lr:>5} {cone:>6} "

@@ -4,7 +4,7 @@
                                     [--model gacnn] [--mode se3] [--calls 10]
 
 A settled Table I scene (embedded objects by default; a mesh folder with `--objects`, e.g. the YCB
-bench meshes) seen by the static Kinect v2-like camera (`grasping.observe`), then the policy's
+bench meshes) seen by the static Kinect v2-like camera (`grasping.view`), then the policy's
 stages: render (with depth noise), cloud, candidates, approach, patches, network, choice (rank),
 for each candidate count, with a bundled network (`load_model`). The first call compiles and is
 reported apart; then `--calls` steps, each with a new seed (new noise, new candidates), and the
@@ -19,9 +19,9 @@ import statistics
 import time
 import warnings
 
-from vacgrasp_jax.grasping.observe import ViewConfig, observe_scene
 from vacgrasp_jax.grasping.planning import plan_grasps
 from vacgrasp_jax.grasping.scenes import SceneConfig, make_scene, object_library
+from vacgrasp_jax.grasping.view import ViewConfig, observe_scene
 from vacgrasp_jax.learn.checkpoint import load_model
 
 

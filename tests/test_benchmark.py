@@ -27,7 +27,6 @@ from vacgrasp_jax.grasping.benchmark import (
     wilson_interval,
 )
 from vacgrasp_jax.grasping.loop import Env, RoundConfig, run_round
-from vacgrasp_jax.grasping.observe import SceneView, ViewConfig, observe_scene
 from vacgrasp_jax.grasping.policies import (
     CENTER_CELL,
     RankedGrasps,
@@ -35,6 +34,7 @@ from vacgrasp_jax.grasping.policies import (
     suctionnet_array,
 )
 from vacgrasp_jax.grasping.scenes import Scene, SceneObject, load_scene, scene_library
+from vacgrasp_jax.grasping.view import SceneView, ViewConfig, observe_scene
 
 # Two cheap rounds: the center policy on two Basic levels, three objects each, hull shapes.
 CONFIG = BenchmarkConfig(
@@ -58,7 +58,7 @@ def test_wilson_interval_known_values():
 def test_suctionnet_rows_are_in_the_camera_frame():
     pose = ViewConfig(height=0.65).pose().astype(np.float64)  # straight down from 0.65 m
     grasps = RankedGrasps(
-        points=np.array([[0.1, 0.2, 0.05]]),
+        centers=np.array([[0.1, 0.2, 0.05]]),
         approaches=np.array([[0.0, 0.0, -1.0]]),
         scores=np.array([0.8]),
         n_candidates=1,
@@ -97,8 +97,8 @@ def test_center_policy_aims_at_the_centre_of_the_largest_clutter():
     big = np.argwhere(mask[:, 25:]) + [0, 25]
     centroid = np.array([big[:, 1].mean() * spacing, -big[:, 0].mean() * spacing])
     # On the table, within one height-map cell of the clutter's centroid, on the clutter's top.
-    assert np.linalg.norm(ranked.points[0, :2] - centroid) <= CENTER_CELL
-    assert ranked.points[0, 2] == pytest.approx(0.05)
+    assert np.linalg.norm(ranked.centers[0, :2] - centroid) <= CENTER_CELL
+    assert ranked.centers[0, 2] == pytest.approx(0.05)
     np.testing.assert_allclose(ranked.approaches[0], [0, 0, -1], atol=1e-6)
     empty = dataclasses.replace(view, mask=np.zeros((h, w), bool))
     assert center_policy()(empty, 0).empty
@@ -115,8 +115,8 @@ def test_center_policy_takes_the_centre_on_the_table_not_in_the_image():
     pixel = view.points[int(np.round(rows.mean())), int(np.round(cols.mean()))]
     assert np.linalg.norm(pixel[:2] - [0.25, 0.2]) > 0.01  # the image's centroid is off the top
     ranked = center_policy()(view, 0)
-    np.testing.assert_allclose(ranked.points[0, :2], [0.25, 0.2], atol=CENTER_CELL)
-    assert ranked.points[0, 2] == pytest.approx(0.2, abs=0.01)
+    np.testing.assert_allclose(ranked.centers[0, :2], [0.25, 0.2], atol=CENTER_CELL)
+    assert ranked.centers[0, 2] == pytest.approx(0.2, abs=0.01)
 
 
 def test_summary_rows_count_and_compare_with_the_paper():
@@ -218,8 +218,8 @@ def test_resume_after_a_kill_gives_the_same_files(finished, tmp_path):
 
 
 @pytest.mark.slow  # ~1 min: a Ray cluster of two workers, each compiling its own programs
-def test_ray_backend_gives_the_serial_results(finished, tmp_path):
-    """Rounds on Ray workers: the same attempts and tables as the serial run (the scenes are
+def test_ray_backend_gives_the_local_results(finished, tmp_path):
+    """Rounds on Ray workers: the same attempts and tables as the local run (the scenes are
     made first, in the driver, so both see the same ones)."""
     pytest.importorskip(
         "ray", reason="the Ray backend needs the ray extra: pip install -e '.[ray]'"
@@ -265,8 +265,8 @@ def test_dexnet_ties_go_to_the_tighter_seal():
     from vacgrasp_jax.grasping.policies import dexnet_score
 
     result = SimpleNamespace(
-        quality=np.array([1.0, 1.0, 0.875, 0.0]), max_stretch=np.array([0.05, 0.01, 0.0, np.inf])
+        scores=np.array([1.0, 1.0, 0.875, 0.0]), max_stretch=np.array([0.05, 0.01, 0.0, np.inf])
     )
     score = dexnet_score(result, DexNet3Config())
     assert list(np.argsort(-score)) == [1, 0, 2, 3]  # ties by stretch, qualities kept in order
-    assert score[3] == 0.0 and np.all(score[:3] - result.quality[:3] <= 0.01 + 1e-12)
+    assert score[3] == 0.0 and np.all(score[:3] - result.scores[:3] <= 0.01 + 1e-12)

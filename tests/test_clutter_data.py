@@ -26,9 +26,9 @@ from vacgrasp_jax.grasping.clutter_data import (
     view_records,
 )
 from vacgrasp_jax.grasping.judge import JudgeWorld
-from vacgrasp_jax.grasping.observe import ViewConfig
 from vacgrasp_jax.grasping.physics import Body, collision_shape, mesh_hash
 from vacgrasp_jax.grasping.scenes import Scene, SceneObject
+from vacgrasp_jax.grasping.view import ViewConfig
 
 UPRIGHT = (1.0, 0.0, 0.0, 0.0)
 

@@ -11,8 +11,8 @@ import trimesh
 
 from vacgrasp_jax.grasping.collision import CollisionConfig, CollisionFilter
 from vacgrasp_jax.grasping.judge import JudgeConfig
-from vacgrasp_jax.grasping.observe import observe_scene
 from vacgrasp_jax.grasping.scenes import Scene, SceneObject
+from vacgrasp_jax.grasping.view import observe_scene
 
 DOWN = np.array([0.0, 0.0, -1.0])
 GRASP = np.array([0.03, 0.0, 0.05])  # 3 cm off the centre of the 10 cm box's top

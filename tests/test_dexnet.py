@@ -140,7 +140,7 @@ def test_flat_box_top_seals_and_resists(scenes):
     assert np.all(r.seal) and np.all(r.resisted)
     assert np.all(r.max_stretch < 0.01)
     assert not np.any(r.hole | r.cone_collision | r.missing)
-    assert np.all(r.quality >= 0.99)
+    assert np.all(r.scores >= 0.99)
     # The cup pulls the nominal weight straight up: f_z = −m g, no friction, no torque.
     np.testing.assert_allclose(r.contact_wrench[:, 2], -0.25 * 9.81, rtol=1e-4)
     np.testing.assert_allclose(r.contact_wrench[:, [0, 1, 3, 4, 5]], 0.0, atol=1e-5)
@@ -152,14 +152,14 @@ def test_box_edge_does_not_seal(scenes):
     centers = [[0.075, 0.0, 0.05], [0.0, 0.05, 0.05], [0.075, 0.05, 0.05]]
     r = score(scenes, "box", centers, DOWN)
     assert not np.any(r.seal)
-    assert np.all(r.quality == 0.0)
+    assert np.all(r.scores == 0.0)
     assert np.all(r.max_stretch > 0.5)  # the springs across the edge reach the table 5 cm down
 
 
 def test_gap_between_boxes_is_a_hole(scenes):
     r = score(scenes, "gap", [[0.0, 0.0, 0.05], [0.0, 0.02, 0.05]], DOWN)
     assert np.all(r.hole) and not np.any(r.seal)
-    assert np.all(r.quality == 0.0)
+    assert np.all(r.scores == 0.0)
     # Well inside one box: seals.
     r = score(scenes, "gap", [[0.034, 0.0, 0.05]], DOWN)
     assert r.seal[0] and not r.hole[0]
@@ -170,7 +170,7 @@ def test_thin_cylinder_does_not_seal(scenes):
     r = score(scenes, "cylinder", [[0.0, 0.0, 0.016], [0.0, 0.03, 0.016]], DOWN)
     assert not np.any(r.seal)
     assert np.all(r.max_stretch > 0.1)
-    assert np.all(r.quality == 0.0)
+    assert np.all(r.scores == 0.0)
 
 
 def test_steep_tilt_seals_but_does_not_resist(scenes):
@@ -178,7 +178,7 @@ def test_steep_tilt_seals_but_does_not_resist(scenes):
     torque of the weight about the estimated centre of mass (com_depth·m·g·sin 60°) exceeds what
     the ring's elastic limit and the residual tolerance allow."""
     r = score(scenes, "tilted", [TILT_CENTRE], -TILT_NORMAL)
-    assert r.seal[0] and not r.resisted[0] and r.quality[0] == 0.0
+    assert r.seal[0] and not r.resisted[0] and r.scores[0] == 0.0
     assert r.max_stretch[0] < 0.02
     assert r.residual[0] ** 2 > DexNet3Config().wrench_norm_thresh
 
@@ -212,9 +212,9 @@ def test_steep_tilt_beyond_the_friction_cone_does_not_resist():
 def test_steep_tilt_friction_on_the_image(scenes):
     """The friction-limited case on the rendered slab and box (a second compile)."""
     r = score(scenes, "tilted", [TILT_CENTRE], -TILT_NORMAL, FRICTION_ONLY)
-    assert r.seal[0] and not r.resisted[0] and r.quality[0] == 0.0
+    assert r.seal[0] and not r.resisted[0] and r.scores[0] == 0.0
     flat = score(scenes, "box", [[0.0, 0.0, 0.05]], DOWN, FRICTION_ONLY)
-    assert flat.seal[0] and flat.resisted[0] and flat.quality[0] == 1.0
+    assert flat.seal[0] and flat.resisted[0] and flat.scores[0] == 1.0
 
 
 def test_batch_shapes_and_finite(scenes):
@@ -226,12 +226,12 @@ def test_batch_shapes_and_finite(scenes):
     approaches = rng.normal(size=(N, 3)) + [0.0, 0.0, -3.0]
     approaches /= np.linalg.norm(approaches, axis=1, keepdims=True)
     r = dexnet3_quality(depth, CAMERA, pose, centers, approaches.astype(np.float32))
-    for name in ("seal", "quality", "resisted", "hole", "cone_collision", "missing"):
+    for name in ("seal", "scores", "resisted", "hole", "cone_collision", "missing"):
         assert getattr(r, name).shape == (N,), name
     assert r.contact_wrench.shape == (N, 6) and r.com.shape == (N, 3)
-    for name in ("quality", "residual", "contact_wrench", "com"):
+    for name in ("scores", "residual", "contact_wrench", "com"):
         assert np.all(np.isfinite(np.asarray(getattr(r, name)))), name
-    q = np.asarray(r.quality)
+    q = np.asarray(r.scores)
     assert np.all((q >= 0) & (q <= 1)) and np.all(q[~np.asarray(r.seal)] == 0)
     assert bool(r.missing[-1]) and not bool(r.seal[-1])
 

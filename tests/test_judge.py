@@ -47,7 +47,7 @@ def test_a_flat_box_top_succeeds(single):
     outcome = judge_grasp(single, [0.0, 0.0, 0.05], DOWN)
     assert outcome.success and outcome.reason == "success"
     assert outcome.target == 0
-    np.testing.assert_allclose(outcome.contact, [0.0, 0.0, 0.05], atol=1e-6)
+    np.testing.assert_allclose(outcome.center, [0.0, 0.0, 0.05], atol=1e-6)
     assert outcome.feasible and outcome.q > 0.95 and outcome.p > 0.95
     # The ring seal: Reg.V closed all round, the full vacuum force.
     assert outcome.sealed_radius == pytest.approx(CONFIG.gripper.vacuum_radius)
@@ -194,7 +194,7 @@ def test_the_oracle_agrees_with_grasp_quality_on_the_posed_mesh():
     pose[:3, 3] = body.position
     posed = pose_mesh(mesh_from_arrays(mesh.vertices, mesh.faces), pose)
     direct = grasp_quality(posed, points, approaches, CONFIG.gripper, settings=CONFIG.settings)
-    np.testing.assert_allclose(scores.quality, np.asarray(direct.q), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(scores.q_raw, np.asarray(direct.q), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(scores.pressure, np.asarray(direct.pressure), rtol=1e-5, atol=1e-6)
     force = (np.asarray(direct.sealed_radius) / CONFIG.gripper.vacuum_radius) ** 2
     seals = np.asarray(direct.feasible) & (force * CONFIG.full_force >= scene.weight(0))

@@ -120,13 +120,13 @@ def test_se2_plan_in_the_camera_frame(images, predictor):
     depth, pose = images["down"]
     plan = plan_grasps(depth, INTRINSICS, predictor, n_candidates=N, mode="se2", seed=0)
     assert plan.frame == "camera" and plan.mode == "se2" and plan.n_valid == N
-    q = np.asarray(plan.quality)
+    q = np.asarray(plan.scores)
     assert np.all(np.diff(q) <= 0) and np.all((q > 0) & (q < 1))
     # q̂ is the network's on the returned patches.
     np.testing.assert_allclose(q, np.asarray(predictor.predict(plan.patches)), atol=1e-6)
     # Top-down: every approach is the viewing axis, camera +z.
     np.testing.assert_array_equal(np.asarray(plan.approaches), np.tile([0.0, 0.0, 1.0], (N, 1)))
-    points = np.asarray(plan.points, np.float64)
+    points = np.asarray(plan.centers, np.float64)
     assert np.all(box_distance(_world(points, pose)) < 2e-5)
     rows, cols = np.asarray(plan.pixels).T
     # The contact is the pixel's point moved onto its neighbours' mean plane: on this noise-free
@@ -157,7 +157,7 @@ def test_se3_approaches_are_the_top_face_normal(images, predictor):
     assert plan.frame == "world" and plan.n_valid == N
     approaches = np.asarray(plan.approaches)
     np.testing.assert_allclose(approaches, np.tile([0.0, 0.0, -1.0], (N, 1)), atol=1e-4)
-    assert np.all(inner_top(np.asarray(plan.points)))
+    assert np.all(inner_top(np.asarray(plan.centers)))
 
     noisy = np.asarray(add_depth_noise(jnp.asarray(depth), jax.random.key(0), 0.002))
     plan = plan_grasps(
@@ -176,9 +176,9 @@ def test_patches_are_the_synthesis_patch_builders(images, predictor):
     depth, pose = images["oblique"]
     plan = plan_grasps(depth, INTRINSICS, predictor, n_candidates=N, mode="se3", camera_pose=pose)
     points, valid = depth_to_points(depth, pose, CAMERA)
-    expected = patches_from_points(points, valid, plan.points, plan.frames)
+    expected = patches_from_points(points, valid, plan.centers, plan.frames)
     np.testing.assert_allclose(np.asarray(plan.patches), np.asarray(expected), rtol=0, atol=1e-6)
-    whole = patches_from_depth(depth, pose, plan.points, plan.frames, CAMERA)
+    whole = patches_from_depth(depth, pose, plan.centers, plan.frames, CAMERA)
     np.testing.assert_allclose(np.asarray(plan.patches), np.asarray(whole), rtol=0, atol=1e-6)
     # Frames are orthonormal with the approach as z, and the patches see the surface.
     frames = np.asarray(plan.frames)
@@ -384,7 +384,7 @@ def test_candidate_draw_is_independent_of_the_depth_noise():
             seed=plan_seed,
         )  # fmt: skip
         rows, cols = np.asarray(plan.pixels).T
-        return noisy[rows, cols] - plane, np.asarray(plan.points)[:, 2] - plane
+        return noisy[rows, cols] - plane, np.asarray(plan.centers)[:, 2] - plane
 
     pixels, contacts = drawn_noise(noise_seed, plan_seed)
     assert abs(pixels.mean()) < 4 * sigma / np.sqrt(N)

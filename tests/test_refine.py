@@ -87,8 +87,8 @@ def test_refine_bad_input(capsule):
         refine_grasps(mesh, centers, approaches, steps=-1)
     with pytest.raises(ValueError, match="cone_angle"):
         refine_grasps(mesh, centers, approaches, cone_angle=2.0)
-    with pytest.raises(ValueError, match=r"\(B, 3\)"):
-        refine_grasps(mesh, centers[0], approaches[0])
+    with pytest.raises(ValueError, match=r"\(3,\) or \(B, 3\)"):
+        refine_grasps(mesh, centers[:, :2], approaches[:, :2])
     with pytest.raises(ValueError, match="finite"):
         refine_grasps(mesh, centers * np.nan, approaches)
 
@@ -149,3 +149,18 @@ def test_gradients_finite_everywhere(capsule):
         jnp.asarray(c, jnp.float32), jnp.asarray(d, jnp.float32)
     )
     assert np.all(np.isfinite(np.asarray(gc))) and np.all(np.isfinite(np.asarray(gd)))
+
+
+@pytest.mark.slow
+def test_one_grasp_refines_as_in_a_batch(capsule, refined):
+    """(3,) in, fields without the batch axis out, the same grasp as in the batch of eight."""
+    mesh, centers, approaches = capsule
+    one = refine_grasps(
+        mesh, centers[0], approaches[0], steps=4, cone_angle=CONE, learning_rate=0.1
+    )
+    assert one.centers.shape == (3,) and one.q.shape == () and one.history.shape == (5,)
+    np.testing.assert_allclose(np.asarray(one.centers), np.asarray(refined.centers[0]), atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(one.history), np.asarray(refined.history[:, 0]), atol=1e-5
+    )
+    assert int(one.best_step) == int(refined.best_step[0])

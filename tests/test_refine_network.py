@@ -1,4 +1,4 @@
-"""Refinement through the network (`grasping.refine`) and its soft patch gradient
+"""Refinement through the network (`grasping.refine_network`) and its soft patch gradient
 (`patches.soft_patches_from_points`)."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from helpers import small_model
 
 from vacgrasp_jax.geometry import frame_from_approach
 from vacgrasp_jax.grasping.planning import DOWN_LOOKING_POSE, plan_grasps
-from vacgrasp_jax.grasping.refine import refine_plan, refine_with_network
+from vacgrasp_jax.grasping.refine_network import refine_plan, refine_with_network
 from vacgrasp_jax.learn.checkpoint import Predictor
 from vacgrasp_jax.learn.models import create_model
 from vacgrasp_jax.types import Gripper
@@ -138,22 +138,22 @@ def test_refinement_never_lowers_q_hat_and_keeps_its_constraints(refined):
     history, ok = np.asarray(result.history), np.asarray(result.admissible)
     assert history.shape == (7, 8) and np.all(np.isfinite(history))
     assert np.all(np.asarray(result.q_hat) >= np.asarray(result.q_hat_start))
-    np.testing.assert_allclose(result.q_hat_start, plan.quality[:8], atol=1e-5)
+    np.testing.assert_allclose(result.q_hat_start, plan.scores[:8], atol=1e-5)
     best = np.asarray(result.best_step)
     np.testing.assert_allclose(result.q_hat, history[best, np.arange(8)], atol=1e-6)
     start_d = np.asarray(plan.approaches[:8])
     d = np.asarray(result.approaches)
     assert np.allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-5)
     assert np.all(np.sum(d * start_d, axis=1) >= math.cos(cone) - 1e-5)
-    moved = np.linalg.norm(np.asarray(result.centers) - np.asarray(plan.points[:8]), axis=1)
+    moved = np.linalg.norm(np.asarray(result.centers) - np.asarray(plan.centers[:8]), axis=1)
     assert np.all(moved <= shift * (1 + 1e-3))
     assert ok[0].all() and result.n_evaluations == 7
     # The refined plan: the refined grasps, sorted by q̂ again, nothing lost.
-    q = np.asarray(new_plan.quality)
+    q = np.asarray(new_plan.scores)
     assert np.all(np.diff(q[np.isfinite(q)]) <= 0) and new_plan.n_valid == plan.n_valid
     for c, qh in zip(np.asarray(result.centers), np.asarray(result.q_hat)):
-        i = int(np.argmin(np.linalg.norm(np.asarray(new_plan.points) - c, axis=1)))
-        assert abs(float(new_plan.quality[i]) - float(qh)) < 1e-6
+        i = int(np.argmin(np.linalg.norm(np.asarray(new_plan.centers) - c, axis=1)))
+        assert abs(float(new_plan.scores[i]) - float(qh)) < 1e-6
 
 
 def test_refined_contact_stays_on_the_cloud(refined):
@@ -179,10 +179,10 @@ def test_camera_and_world_frames_agree(refined, predictor):
     depth, plan, _, result = refined
     rotation = DOWN_LOOKING_POSE[:3, :3]
     world = refine_with_network(
-        predictor,
         depth,
         CAMERA,
-        np.asarray(plan.points[:8]) @ rotation.T,
+        predictor,
+        np.asarray(plan.centers[:8]) @ rotation.T,
         np.asarray(plan.approaches[:8]) @ rotation.T,
         camera_pose=DOWN_LOOKING_POSE,
         steps=6,
@@ -195,13 +195,13 @@ def test_bad_input_is_one_clear_error(predictor):
     depth = bumpy_depth()
     good = np.zeros((2, 3), np.float32)
     with pytest.raises(ValueError, match="must be a JAX model"):
-        refine_with_network(lambda p: p.sum(), depth, CAMERA, good, good)
+        refine_with_network(depth, CAMERA, lambda p: p.sum(), good, good)
     with pytest.raises(ValueError, match="non-zero"):
-        refine_with_network(predictor, depth, CAMERA, good, good)
+        refine_with_network(depth, CAMERA, predictor, good, good)
     with pytest.raises(ValueError, match="steps"):
-        refine_with_network(predictor, depth, CAMERA, good, good + 1, steps=-1)
+        refine_with_network(depth, CAMERA, predictor, good, good + 1, steps=-1)
     with pytest.raises(ValueError, match="cone_angle"):
-        refine_with_network(predictor, depth, CAMERA, good, good + 1, cone_angle=2.0)
+        refine_with_network(depth, CAMERA, predictor, good, good + 1, cone_angle=2.0)
 
 
 def test_refine_policies_are_made_by_name(predictor):

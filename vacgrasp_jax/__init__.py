@@ -22,7 +22,11 @@ from vacgrasp_jax.grasping.judge import (
 )
 from vacgrasp_jax.grasping.physics import PhysicsConfig, PhysicsError
 from vacgrasp_jax.grasping.planning import DepthImageError, GraspPlan, plan_grasps, read_depth_image
-from vacgrasp_jax.grasping.refine import NetworkRefineResult, refine_plan, refine_with_network
+from vacgrasp_jax.grasping.refine_network import (
+    NetworkRefineResult,
+    refine_plan,
+    refine_with_network,
+)
 from vacgrasp_jax.grasping.scenes import (
     Scene,
     SceneConfig,

@@ -1,10 +1,12 @@
-"""Frames, safe vector maths, the ray–triangle kernel used by deformation tracking, and chunked
-batching (`map_chunks`) shared by the stages."""
+"""Frames, safe vector maths, the ray–triangle kernel used by deformation tracking, chunked
+batching (`map_chunks`) shared by the stages, and the host-side check of grasps given as arrays
+(`check_grasps`)."""
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 # A finite stand-in for "no hit": finite so that gradients through `min`/`where` stay NaN-free.
 NO_HIT = 1e3
@@ -104,6 +106,13 @@ def map_chunks(fn, grasps, size: int):
 
     `grasps` is a pytree of arrays with a leading batch axis; the last chunk is padded by
     repeating the last grasp, and the padding is cut from the result.
+
+    Why chunks under `lax.map` and not one `vmap` over the batch: the kernels' intermediates (the
+    projection's lists are sized per chunk, its limit times the chunk's grasps; a patch renderer's
+    pixels; Dex-Net's perturbed grasps) would then exist for every grasp at once, so memory would
+    grow with B and the working set leave the caches, and each B would compile its own program.
+    One chunk at a time keeps memory bounded and one program (per chunk size) serves any B; on
+    the quality kernel chunks of 16–128 grasps ran alike (docs/performance.md).
     """
     n = jax.tree.leaves(grasps)[0].shape[0]
     size = min(size, n)
@@ -114,3 +123,26 @@ def map_chunks(fn, grasps, size: int):
     chunks = jax.tree.map(lambda x: x.reshape(-1, size, *x.shape[1:]), grasps)
     results = jax.lax.map(fn, chunks)
     return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:])[:n], results)
+
+
+def check_grasps(name: str, centers, approaches, *, single: bool = True):
+    """Grasps given on the host as contact points and approaches, (3,) each for one grasp (when
+    `single`) or (B, 3) each: returned as (B, 3) float32 NumPy arrays, with whether one (3,)
+    grasp was given (its results then lose the batch axis). Raises ValueError, one line naming
+    `name`, for other shapes, values that are not finite, or a zero approach."""
+    centers = np.asarray(centers, np.float32)
+    approaches = np.asarray(approaches, np.float32)
+    one = single and centers.shape == (3,) and approaches.shape == (3,)
+    if one:
+        centers, approaches = centers[None], approaches[None]
+    if centers.ndim != 2 or centers.shape[-1] != 3 or approaches.shape != centers.shape:
+        shapes = "(3,) or (B, 3)" if single else "(N, 3)"
+        raise ValueError(
+            f"{name}: centers and approaches must both be {shapes}; got {centers.shape} and "
+            f"{approaches.shape}"
+        )
+    if not (np.all(np.isfinite(centers)) and np.all(np.isfinite(approaches))):
+        raise ValueError(f"{name}: centers and approaches must be finite")
+    if np.any(np.linalg.norm(approaches, axis=-1) < 1e-12):
+        raise ValueError(f"{name}: approaches must be non-zero")
+    return centers, approaches, one

@@ -437,7 +437,7 @@ def plot_plan(
     )  # fmt: skip
     fig.colorbar(heat, ax=ax, fraction=0.046, pad=0.03, label="predicted quality q̂")
 
-    points = np.asarray(plan.points, np.float64)
+    points = np.asarray(plan.centers, np.float64)
     approaches = np.asarray(plan.approaches, np.float64)
     if plan.frame == "world":
         if camera_pose is None:
@@ -451,7 +451,7 @@ def plot_plan(
         return camera.fx * p[0] / z + camera.cx, camera.fy * p[1] / z + camera.cy
 
     n = min(top, plan.n_valid)
-    quality = np.asarray(plan.quality)
+    quality = np.asarray(plan.scores)
     for rank in reversed(range(n)):  # the best drawn last, on top
         color = "white" if rank == 0 else "magenta"
         u, v = pixel(points[rank])

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from vacgrasp_jax.cli._common import (
     EXIT_RUNTIME,
+    PROG,
     CliError,
     _config,
     _experiment_arguments,
@@ -114,8 +115,8 @@ def add_benchmark(parser: argparse.ArgumentParser, common: argparse.ArgumentPars
         out="results folder (resumed when it exists)",
         json_help="print the summary as JSON",
     )
-    parser.add_argument("--backend", choices=("serial", "ray"), default="serial",
-                        help="rounds in this process or on Ray workers")  # fmt: skip
+    parser.add_argument("--backend", choices=("local", "ray", "serial"), default="local",
+                        help="rounds in this process or on Ray workers (serial: old name of local)")  # fmt: skip
     parser.add_argument("--workers", type=_positive_int, default=2, help="Ray workers (default 2)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(run=_cmd_benchmark)
@@ -195,6 +196,11 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
         run_benchmark,
     )
 
+    if args.backend == "serial":
+        print(
+            f"{PROG}: warning: --backend serial is deprecated; use --backend local", file=sys.stderr
+        )
+        args.backend = "local"
     config = _config(load_benchmark_config, args)
     out = _output_folder(args.out)
     bars = []

@@ -56,6 +56,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
+from vacgrasp_jax._deprecation import warn
 from vacgrasp_jax.errors import VacgraspError
 from vacgrasp_jax.types import Q_MIN, Gripper, Settings
 
@@ -64,7 +65,7 @@ __all__ = [
     "ConfigError",
     "GraspsConfig",
     "ObjectsConfig",
-    "SceneConfig",
+    "PlacementConfig",
     "SplitConfig",
     "SynthesisConfig",
     "config_from_dict",
@@ -153,7 +154,7 @@ class ObjectsConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class SceneConfig:
+class PlacementConfig:
     """[scene]: how each object is placed (paper IV-H).
 
     Attributes:
@@ -298,7 +299,7 @@ class SynthesisConfig:
     Attributes:
       seed: the experiment seed (int in [0, 2**63)); every unit's seed derives from it.
       objects: [objects], see `ObjectsConfig`.
-      scene: [scene], see `SceneConfig`.
+      scene: [scene], see `PlacementConfig`.
       grasps: [grasps], see `GraspsConfig`.
       camera: [camera], see `CameraConfig`.
       split: [split], see `SplitConfig`.
@@ -308,7 +309,7 @@ class SynthesisConfig:
 
     seed: int = 0
     objects: ObjectsConfig = dataclasses.field(default_factory=ObjectsConfig)
-    scene: SceneConfig = dataclasses.field(default_factory=SceneConfig)
+    scene: PlacementConfig = dataclasses.field(default_factory=PlacementConfig)
     grasps: GraspsConfig = dataclasses.field(default_factory=GraspsConfig)
     camera: CameraConfig = dataclasses.field(default_factory=CameraConfig)
     split: SplitConfig = dataclasses.field(default_factory=SplitConfig)
@@ -645,3 +646,10 @@ def _to_json(value: Any) -> Any:
     if isinstance(value, list | tuple):
         return [_to_json(v) for v in value]
     return value
+
+
+def __getattr__(name: str):
+    if name == "SceneConfig":  # its name before 0.2; the clutter's `scenes.SceneConfig` stays
+        warn("vacgrasp_jax.data.config.SceneConfig is deprecated; use PlacementConfig")
+        return PlacementConfig
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

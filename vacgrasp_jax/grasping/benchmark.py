@@ -37,13 +37,13 @@ from typing import Literal
 
 import numpy as np
 
+from vacgrasp_jax._deprecation import warn
 from vacgrasp_jax.data.config import ConfigError, config_to_dict, load_config
 from vacgrasp_jax.data.dataset import atomic_write_bytes, write_json
 from vacgrasp_jax.errors import VacgraspError
 from vacgrasp_jax.grasping.collision import CollisionConfig
 from vacgrasp_jax.grasping.judge import JudgeConfig
 from vacgrasp_jax.grasping.loop import Env, RoundConfig, RoundResult, run_round
-from vacgrasp_jax.grasping.observe import ViewConfig
 from vacgrasp_jax.grasping.policies import METHODS, make_policy
 from vacgrasp_jax.grasping.scenes import (
     LEVELS,
@@ -54,6 +54,7 @@ from vacgrasp_jax.grasping.scenes import (
     object_library,
     save_scene,
 )
+from vacgrasp_jax.grasping.view import ViewConfig
 
 __all__ = [
     "PAPER_TABLE_II",
@@ -168,7 +169,7 @@ class RoundsSection:
 
 @dataclasses.dataclass(frozen=True)
 class CameraSection:
-    """[camera]: the static camera (`observe.ViewConfig`): height above the table [m], depth noise
+    """[camera]: the static camera (`view.ViewConfig`): height above the table [m], depth noise
     σ [m]."""
 
     height: float = 0.85
@@ -387,7 +388,7 @@ def run_benchmark(
     config: BenchmarkConfig,
     out: str | os.PathLike,
     *,
-    backend: Literal["serial", "ray"] = "serial",
+    backend: Literal["local", "ray"] = "local",
     workers: int = 1,
     progress: Callable[[str], None] | None = None,
     bar: Callable[[int, int], Callable[[], None]] | None = None,
@@ -397,7 +398,8 @@ def run_benchmark(
     Args:
       config: the benchmark.
       out: its folder (made if missing; a folder of another config is refused).
-      backend: "serial" (this process) or "ray" (rounds on Ray workers).
+      backend: "local" (this process) or "ray" (rounds on Ray workers); "serial", its name
+        before 0.2, still means "local", with a DeprecationWarning.
       workers: Ray workers.
       progress: called with a line of text at each stage.
       bar: called once with (rounds done, rounds in all); returns a callable to call after each
@@ -405,6 +407,11 @@ def run_benchmark(
     Raises:
       BenchmarkError: the folder holds another config, bad objects, no Ray.
     """
+    if backend == "serial":
+        warn('run_benchmark: backend "serial" is deprecated; use "local"')
+        backend = "local"
+    if backend not in ("local", "ray"):
+        raise BenchmarkError(f"backend must be 'local' or 'ray', got {backend!r}")
     say = progress or (lambda _: None)
     out = Path(out)
     resolved = config_to_dict(config)
@@ -423,14 +430,12 @@ def run_benchmark(
     tick = bar(total - len(todo), total) if bar is not None else (lambda: None)
     if backend == "ray" and todo:
         _run_ray(config, library, todo, out, workers, tick)
-    elif backend == "serial":
+    else:
         for method, level, k, scene in todo:
             say(f"round: {method}, level {level}, clutter {k + 1}")
             record = _run_one(config, library, scene, method, level, k)
             write_json(_round_path(out, method, level, k), record)
             tick()
-    elif backend != "ray":
-        raise BenchmarkError(f"backend must be 'serial' or 'ray', got {backend!r}")
     return write_results(config, out, library)
 
 

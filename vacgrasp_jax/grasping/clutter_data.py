@@ -45,7 +45,6 @@ from vacgrasp_jax.data.config import ConfigError, config_to_dict, load_config
 from vacgrasp_jax.data.dataset import DatasetWriter, empty_records
 from vacgrasp_jax.grasping import benchmark
 from vacgrasp_jax.grasping.judge import JudgeConfig, JudgeWorld
-from vacgrasp_jax.grasping.observe import ViewConfig, object_pose, observe_scene, scene_faces
 from vacgrasp_jax.grasping.planning import plan_grasps
 from vacgrasp_jax.grasping.scenes import (
     Scene,
@@ -55,6 +54,7 @@ from vacgrasp_jax.grasping.scenes import (
     object_library,
     remove_object,
 )
+from vacgrasp_jax.grasping.view import ViewConfig, object_pose, observe_scene, scene_faces
 from vacgrasp_jax.types import Gripper
 
 __all__ = ["ClutterDataConfig", "load_clutter_config", "synthesize_clutter", "view_records"]
@@ -235,12 +235,12 @@ def view_records(
         seed=seeds[1], camera_pose=seen.pose, mask=seen.mask, gripper=Gripper(), map_stride=16,
     ))  # fmt: skip
     n = plan.n_valid
-    points, approaches = np.asarray(plan.points[:n]), np.asarray(plan.approaches[:n])
+    points, approaches = np.asarray(plan.centers[:n]), np.asarray(plan.approaches[:n])
     scores = world.oracle_quality(points, approaches)
     records = empty_records(n)
     records["patch"] = np.asarray(plan.patches[:n], np.float32)
     records["q"] = scores.q.astype(np.float32)
-    records["feasible"] = scores.quality > 0
+    records["feasible"] = scores.q_raw > 0
     records["pressure"] = scores.pressure.astype(np.float32)
     names = [o.name for o in scene.objects]
     targets = scores.target

@@ -30,6 +30,7 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
+from vacgrasp_jax._deprecation import renamed
 from vacgrasp_jax.grasping.judge import JudgeConfig
 
 __all__ = ["CollisionConfig", "CollisionFilter"]
@@ -78,24 +79,25 @@ class CollisionFilter:
 
     @classmethod
     def from_view(cls, view, config: CollisionConfig = CollisionConfig()) -> CollisionFilter:
-        """The filter of an `observe.SceneView` (every valid pixel: objects and table)."""
+        """The filter of an `view.SceneView` (every valid pixel: objects and table)."""
         return cls(view.points[view.valid], config)
 
-    def reasons(self, contacts: np.ndarray, approaches: np.ndarray) -> np.ndarray:
+    @renamed(contacts="centers")
+    def reasons(self, centers: np.ndarray, approaches: np.ndarray) -> np.ndarray:
         """(n,) why each candidate is rejected: "" (free), "tilt", "table" or "cloud"."""
-        contacts = np.asarray(contacts, np.float64).reshape(-1, 3)
+        centers = np.asarray(centers, np.float64).reshape(-1, 3)
         approaches = np.asarray(approaches, np.float64).reshape(-1, 3)
         approaches = approaches / np.linalg.norm(approaches, axis=1, keepdims=True)
         judge = self.config.judge
         radius = judge.body_radius + self.config.clearance
         near, far = judge.gripper.band_height, judge.approach_from
-        out = np.full(len(contacts), "", dtype=object)
+        out = np.full(len(centers), "", dtype=object)
         out[-approaches[:, 2] < math.cos(self.config.max_tilt)] = "tilt"
 
         # The swept body's lowest point: an end of its axis, less the radius across it.
         across = radius * np.sqrt(np.clip(1.0 - approaches[:, 2] ** 2, 0.0, 1.0))
         lowest = np.minimum(
-            contacts[:, 2] - near * approaches[:, 2], contacts[:, 2] - far * approaches[:, 2]
+            centers[:, 2] - near * approaches[:, 2], centers[:, 2] - far * approaches[:, 2]
         )
         out[(out == "") & (lowest - across < 0.0)] = "table"
 
@@ -104,14 +106,14 @@ class CollisionFilter:
         step = radius
         depths = np.arange(near + step / 2, far + step / 2, step)
         ball = math.hypot(radius, step / 2)
-        centres = contacts[todo, None, :] - depths[None, :, None] * approaches[todo, None, :]
+        centres = centers[todo, None, :] - depths[None, :, None] * approaches[todo, None, :]
         found = self.tree.query_ball_point(centres.reshape(-1, 3), ball)
         for row, i in enumerate(todo):
             near_path = found[row * len(depths) : (row + 1) * len(depths)]
             index = np.unique(np.concatenate([np.asarray(f, np.int64) for f in near_path]))
             if len(index) < self.config.min_points:
                 continue
-            offset = self.points[index] - contacts[i]
+            offset = self.points[index] - centers[i]
             s = offset @ approaches[i]
             across2 = np.sum(offset * offset, axis=1) - s * s
             inside = (s < -near) & (s >= -far) & (across2 <= radius * radius)
@@ -119,6 +121,7 @@ class CollisionFilter:
                 out[i] = "cloud"
         return out
 
-    def free(self, contacts: np.ndarray, approaches: np.ndarray) -> np.ndarray:
+    @renamed(contacts="centers")
+    def free(self, centers: np.ndarray, approaches: np.ndarray) -> np.ndarray:
         """(n,) bool, the candidate's gripper reaches it without collision (see the module doc)."""
-        return self.reasons(contacts, approaches) == ""
+        return self.reasons(centers, approaches) == ""

@@ -76,7 +76,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from vacgrasp_jax.geometry import frame_from_approach, map_chunks, normalize
+from vacgrasp_jax._deprecation import rename_fields
+from vacgrasp_jax.geometry import check_grasps, frame_from_approach, map_chunks, normalize
 from vacgrasp_jax.types import Gripper
 from vacgrasp_jax.world.camera import Camera
 
@@ -189,7 +190,7 @@ class DexNet3Result:
     Attributes:
       seal: (N,) bool, the cup seals (no over-stretched perimeter spring, no hole, no cone
         collision, every ring vertex on the surface).
-      quality: (N,) in [0, 1], the robust wrench resistance (fraction of perturbed grasps that
+      scores: (N,) in [0, 1], the robust wrench resistance (fraction of perturbed grasps that
         seal and resist), 0 without a seal.
       resisted: (N,) bool, the nominal grasp resists the target wrench (seal or not).
       max_stretch: (N,) largest relative stretch of a perimeter spring (inf where a vertex
@@ -206,7 +207,7 @@ class DexNet3Result:
     """
 
     seal: jax.Array
-    quality: jax.Array
+    scores: jax.Array
     resisted: jax.Array
     max_stretch: jax.Array
     max_flexion_strain: jax.Array
@@ -217,6 +218,9 @@ class DexNet3Result:
     residual: jax.Array
     contact_wrench: jax.Array
     com: jax.Array
+
+
+rename_fields(DexNet3Result, quality="scores")
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -458,7 +462,7 @@ def _quality(depth, pose, centers, approaches, camera: Camera, config: DexNet3Co
         ok = (grasps["seal"] & grasps["resisted"]).astype(jnp.float32)
         robust = jnp.mean(ok[1:]) if config.n_perturbations else ok[0]
         nominal = {k: v[0] for k, v in grasps.items()}
-        nominal["quality"] = jnp.where(nominal["seal"], robust, 0.0)
+        nominal["scores"] = jnp.where(nominal["seal"], robust, 0.0)
         return nominal
 
     def chunk(grasps):
@@ -485,7 +489,7 @@ def dexnet3_quality(
       approaches: (N, 3) approach directions (into the surface), world frame; normalised here.
       config: the model's constants (static; see the module doc).
     Returns:
-      DexNet3Result with (N,) seal, quality ∈ [0, 1] and the nominal grasps' diagnostics.
+      DexNet3Result with (N,) seal, scores ∈ [0, 1] and the nominal grasps' diagnostics.
     """
     depth = jnp.asarray(depth, jnp.float32)
     if depth.ndim != 2 or depth.shape != (camera.height, camera.width):
@@ -495,13 +499,8 @@ def dexnet3_quality(
     pose = jnp.asarray(camera_pose, jnp.float32)
     if pose.shape != (4, 4):
         raise ValueError(f"dexnet3_quality: camera_pose must be (4, 4), got {pose.shape}")
-    centers = jnp.asarray(centers, jnp.float32)
-    approaches = jnp.asarray(approaches, jnp.float32)
-    if centers.ndim != 2 or centers.shape[1] != 3 or approaches.shape != centers.shape:
-        raise ValueError(
-            f"dexnet3_quality: centers and approaches must both be (N, 3), got {centers.shape} "
-            f"and {approaches.shape}"
-        )
+    centers, approaches, _ = check_grasps("dexnet3_quality", centers, approaches, single=False)
     if centers.shape[0] == 0:
         raise ValueError("dexnet3_quality: no candidates")
+    centers, approaches = jnp.asarray(centers), jnp.asarray(approaches)
     return DexNet3Result(**_quality(depth, pose, centers, approaches, camera, config))

@@ -76,6 +76,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import trimesh
 
+from vacgrasp_jax._deprecation import rename_fields, renamed
 from vacgrasp_jax.grasping.physics import Body, PhysicsConfig, _Simulation, mesh_hash
 from vacgrasp_jax.types import Gripper, Mesh, Settings
 
@@ -227,7 +228,8 @@ class Outcome:
       success: the target, and only it, is held at the end.
       reason: one of `REASONS`.
       target: index of the target object (into the world's objects), None when missed.
-      contact: (3,) the contact point c on the target [m], None when missed.
+      center: (3,) the contact point c on the target [m], None when missed (written to JSON as
+        "contact", as before).
       q: grasp quality of the pad on the target alone (0 before stage 3).
       p: its normalised pressure (17) (0 before stage 3).
       sealed_radius: [m] the contact ring it closes around the pad centre (0 before stage 3).
@@ -249,7 +251,7 @@ class Outcome:
     success: bool
     reason: str
     target: int | None
-    contact: tuple[float, float, float] | None = None
+    center: tuple[float, float, float] | None = None
     q: float = 0.0
     p: float = 0.0
     sealed_radius: float = 0.0
@@ -266,8 +268,8 @@ class Outcome:
     stage_s: Mapping[str, float] = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        out = dataclasses.asdict(self)
-        out["contact"] = None if self.contact is None else list(self.contact)
+        out = {"contact" if k == "center" else k: v for k, v in dataclasses.asdict(self).items()}
+        out["contact"] = None if self.center is None else list(self.center)
         for key in ("covered", "collided", "occluded_by", "others_lifted"):
             out[key] = list(out[key])
         out["stage_s"] = dict(self.stage_s)
@@ -282,16 +284,20 @@ class OracleScores:
       target: (N,) int target index, −1 where missed.
       q: (N,) grasp quality on the true target mesh; 0 where missed, collision or no seal (or
         a seal weaker than the target's weight or than its torque about the contact).
-      quality: (N,) the raw q of the pad on the target (0 where missed or collision).
+      q_raw: (N,) the raw q of the pad on the target (0 where missed or collision).
       pressure: (N,) its p.
       reason: (N,) "ok", "missed", "collision" or "no seal".
     """
 
     target: np.ndarray
     q: np.ndarray
-    quality: np.ndarray
+    q_raw: np.ndarray
     pressure: np.ndarray
     reason: tuple[str, ...]
+
+
+rename_fields(Outcome, contact="center")
+rename_fields(OracleScores, quality="q_raw")
 
 
 # -------------------------------------------------------------------------------------------------
@@ -478,19 +484,20 @@ class JudgeWorld:
 
     # -- stage 3 ---------------------------------------------------------------------------------
 
-    def qualities(self, index: int, contacts: np.ndarray, approaches: np.ndarray):
+    @renamed(contacts="centers")
+    def qualities(self, index: int, centers: np.ndarray, approaches: np.ndarray):
         """`grasp_quality` (GraspResult as NumPy, (n,) fields) of the pad on object `index` alone,
         the batch padded to `settings.batch_size` times a power of two, so that the oracle's
         batches of every size share a handful of compiles."""
         from vacgrasp_jax.sim.quality import grasp_quality
 
-        n = len(contacts)
+        n = len(centers)
         chunk = self.config.settings.batch_size
         size = chunk << max(0, (-(-n // chunk) - 1).bit_length())
         pick = np.minimum(np.arange(size), n - 1)
         result = grasp_quality(
             self.posed_mesh(index),
-            np.asarray(contacts, np.float32)[pick],
+            np.asarray(centers, np.float32)[pick],
             np.asarray(approaches, np.float32)[pick],
             self.config.gripper,
             settings=self.config.settings,
@@ -519,11 +526,12 @@ class JudgeWorld:
         body = self.bodies[index]
         return self.config.physics.density * body.shape.volume * body.scale**3 * GRAVITY
 
-    def gravity_torque(self, index: int, contacts: np.ndarray) -> np.ndarray:
+    @renamed(contacts="centers")
+    def gravity_torque(self, index: int, centers: np.ndarray) -> np.ndarray:
         """(N,) [N m] the torque of object `index`'s weight about each contact point (N, 3): what
         the seal must resist, at rest, to hold it there."""
         com = self.poses[index] @ np.append(self.bodies[index].shape.center_of_mass, 1.0)
-        arm = com[:3] - np.asarray(contacts, np.float64).reshape(-1, 3)
+        arm = com[:3] - np.asarray(centers, np.float64).reshape(-1, 3)
         return np.linalg.norm(np.cross(arm, [0.0, 0.0, -self.weight(index)]), axis=1)
 
     # -- stage 4 ---------------------------------------------------------------------------------
@@ -537,30 +545,32 @@ class JudgeWorld:
         sim.mujoco.mj_forward(sim.model, sim.data)
         return sim
 
-    def lift(self, target: int, contact, approach, force_limit: float) -> dict:
-        """Stage 4: the force-limited lift of `target` held at `contact` (see the module doc).
+    @renamed(contact="center")
+    def lift(self, target: int, center, approach, force_limit: float) -> dict:
+        """Stage 4: the force-limited lift of `target` held at `center` (see the module doc).
 
         Returns a dict: held (bool), broke_at ([s] or None), target_rise [m], rises (n,) [m] of
         every object's centre of mass, timestep [s].
         """
-        return _lift(self._simulation(), target, contact, approach, force_limit, self.config)
+        return _lift(self._simulation(), target, center, approach, force_limit, self.config)
 
     # -- the judge -------------------------------------------------------------------------------
 
-    def judge(self, point, approach) -> Outcome:
-        """Judge one grasp (see the module doc); `point` (3,) [m], `approach` (3,) into the
+    @renamed(point="center")
+    def judge(self, center, approach) -> Outcome:
+        """Judge one grasp (see the module doc); `center` (3,) [m], `approach` (3,) into the
         object (normalised here)."""
-        point, approach = _check_grasp(point, approach)
+        center, approach = _check_grasp(center, approach)
         config = self.config
         stages: dict[str, float] = {}
         clock = time.perf_counter()
-        geometry = self._geometry(point, approach)
+        geometry = self._geometry(center, approach)
         stages["geometry"] = round(time.perf_counter() - clock, 6)
         if geometry.target is None:
             return Outcome(False, "missed", None, stage_s=stages)
         base = dict(
             target=geometry.target,
-            contact=tuple(float(x) for x in geometry.contact),
+            center=tuple(float(x) for x in geometry.contact),
             covered=geometry.covered,
             collided=geometry.collided,
         )
@@ -608,24 +618,27 @@ class JudgeWorld:
             **base,
         )
 
-    def oracle_quality(self, points, approaches) -> OracleScores:
+    @renamed(points="centers")
+    def oracle_quality(self, centers, approaches) -> OracleScores:
         """Stages 1–3 for N candidates, qualities batched per target (see `oracle_quality`)."""
-        points = np.asarray(points, np.float64).reshape(-1, 3)
+        centers = np.asarray(centers, np.float64).reshape(-1, 3)
         approaches = np.asarray(approaches, np.float64).reshape(-1, 3)
-        if len(points) != len(approaches):
-            raise ValueError(f"oracle_quality: {len(points)} points, {len(approaches)} approaches")
-        n = len(points)
+        if len(centers) != len(approaches):
+            raise ValueError(
+                f"oracle_quality: {len(centers)} centers, {len(approaches)} approaches"
+            )
+        n = len(centers)
         target = np.full(n, -1, np.int64)
         q = np.zeros(n)
-        quality = np.zeros(n)
+        q_raw = np.zeros(n)
         pressure = np.zeros(n)
         reason = ["missed"] * n
         contacts = np.zeros((n, 3))
         directions = np.zeros((n, 3))
         geometries: list[_Geometry | None] = [None] * n
         for i in range(n):
-            point, approach = _check_grasp(points[i], approaches[i])
-            geometry = self._geometry(point, approach)
+            center, approach = _check_grasp(centers[i], approaches[i])
+            geometry = self._geometry(center, approach)
             if geometry.target is None:
                 continue
             target[i] = geometry.target
@@ -647,13 +660,13 @@ class JudgeWorld:
                 self.gravity_torque(int(k), contacts[rows]) <= torque_limits
             )
             seals &= ~np.array(occluded) & held
-            quality[rows] = result["q"]
+            q_raw[rows] = result["q"]
             pressure[rows] = result["pressure"]
             q[rows] = np.where(seals, result["q"], 0.0)
             for row, sealed in zip(rows, seals):
                 if not sealed:
                     reason[row] = "no seal"
-        return OracleScores(target, q, quality, pressure, tuple(reason))
+        return OracleScores(target, q, q_raw, pressure, tuple(reason))
 
 
 # -------------------------------------------------------------------------------------------------
@@ -798,18 +811,20 @@ def _lift(sim: _Simulation, target: int, contact, approach, force_limit: float, 
 # Functional entry points.
 
 
-def judge_grasp(world: JudgeWorld, point, approach) -> Outcome:
+@renamed(point="center")
+def judge_grasp(world: JudgeWorld, center, approach) -> Outcome:
     """Judge one grasp on the true scene `world` (see the module doc).
 
     Args:
       world: the scene state (`JudgeWorld`).
-      point: (3,) contact point [m], world frame.
+      center: (3,) contact point [m], world frame.
       approach: (3,) approach direction into the object (any length > 0).
     """
-    return world.judge(point, approach)
+    return world.judge(center, approach)
 
 
-def oracle_quality(world: JudgeWorld, points, approaches) -> OracleScores:
+@renamed(points="centers")
+def oracle_quality(world: JudgeWorld, centers, approaches) -> OracleScores:
     """The simulator's score of N candidate grasps on the true meshes, to rank them by.
 
     Per candidate: its target (stage 1) and q of the pad on the target mesh alone, 0 where missed,
@@ -820,7 +835,7 @@ def oracle_quality(world: JudgeWorld, points, approaches) -> OracleScores:
 
     Args:
       world: the scene state.
-      points: (N, 3) contact points [m].
+      centers: (N, 3) contact points [m].
       approaches: (N, 3) approach directions into the objects.
     """
-    return world.oracle_quality(points, approaches)
+    return world.oracle_quality(centers, approaches)

@@ -25,9 +25,9 @@ import trimesh
 
 from vacgrasp_jax.data.dataset import json_safe
 from vacgrasp_jax.grasping.judge import JudgeConfig, JudgeWorld
-from vacgrasp_jax.grasping.observe import ViewConfig, observe_scene, scene_faces
 from vacgrasp_jax.grasping.policies import Policy
 from vacgrasp_jax.grasping.scenes import Scene, remove_object
+from vacgrasp_jax.grasping.view import ViewConfig, observe_scene, scene_faces
 
 __all__ = ["Attempt", "Env", "RoundConfig", "RoundResult", "RoundState", "run_round", "step"]
 
@@ -149,7 +149,7 @@ def step(policy: Policy, state: RoundState, env: Env) -> tuple[RoundState, Attem
         outcome = {"success": False, "reason": "no candidate", "target": None}
         point = approach = score = None
     else:
-        point, approach, score = ranked.points[0], ranked.approaches[0], ranked.scores[0]
+        point, approach, score = ranked.centers[0], ranked.approaches[0], ranked.scores[0]
         outcome = json_safe(world.judge(point, approach).to_dict())
         for stage, s in outcome.pop("stage_s", {}).items():
             seconds[f"judge.{stage}"] = round(s, 4)

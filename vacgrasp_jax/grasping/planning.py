@@ -52,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from vacgrasp_jax._deprecation import rename_fields
 from vacgrasp_jax.errors import VacgraspError
 from vacgrasp_jax.geometry import frame_from_approach, map_chunks, normalize
 from vacgrasp_jax.types import Gripper
@@ -90,10 +91,10 @@ class GraspPlan:
     with `valid` False (fewer candidate pixels than asked for) last.
 
     Attributes:
-      points: (n, 3) contact points [m], in `frame`.
+      centers: (n, 3) contact points [m], in `frame`.
       approaches: (n, 3) unit approach directions (into the surface), in `frame`.
       frames: (n, 3, 3) GCS axes as rows, in `frame` (the patches' frames; x is roll 0).
-      quality: (n,) q̂ ∈ (0, 1); −inf where not valid.
+      scores: (n,) q̂ ∈ (0, 1) (or the `scorer`'s value); −inf where not valid.
       pixels: (n, 2) int32 (row, column) of each contact point in the image.
       valid: (n,) bool, a real candidate.
       patches: (n, 3, 24, 24) the network's inputs [m].
@@ -104,10 +105,10 @@ class GraspPlan:
       seconds: ((stage, seconds), …): wall time of each stage of this call, compiles included.
     """
 
-    points: jax.Array
+    centers: jax.Array
     approaches: jax.Array
     frames: jax.Array
-    quality: jax.Array
+    scores: jax.Array
     pixels: jax.Array
     valid: jax.Array
     patches: jax.Array
@@ -127,8 +128,8 @@ class GraspPlan:
         return [
             {
                 "rank": int(i) + 1,
-                "q_hat": float(host.quality[i]),
-                "point": [float(x) for x in host.points[i]],
+                "q_hat": float(host.scores[i]),
+                "point": [float(x) for x in host.centers[i]],
                 "approach": [float(x) for x in host.approaches[i]],
                 "pixel": [int(x) for x in host.pixels[i]],
             }
@@ -140,6 +141,9 @@ class GraspPlan:
         times = dict(self.seconds)
         times["total"] = sum(times.values())
         return times
+
+
+rename_fields(GraspPlan, points="centers", quality="scores")
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -1,7 +1,7 @@
 """Grasp policies: one observation in, ranked grasps out (paper Section VII-B's methods).
 
 Every policy is called as `policy(view, seed, truth=None) -> RankedGrasps`, where `view` is the
-static camera's `observe.SceneView`; only the oracle reads `truth` (the judge's world of true
+static camera's `view.SceneView`; only the oracle reads `truth` (the judge's world of true
 meshes). All of them draw their candidates, approaches and patches through `planning.plan_grasps`
 (the patch builder of dataset synthesis) and differ only in how they score them:
 
@@ -21,7 +21,7 @@ meshes). All of them draw their candidates, approaches and patches through `plan
       bound on what the candidates allow, not a competitor;
   gacnn-se3-refine, gacnn-se2-refine (and the cnn-*-refine twins): the network's plan with its
       best `refine_top_k` (8) candidates refined by gradient ascent on q̂ through the patch
-      builder (`grasping.refine.refine_plan`: 10 steps, the approach within 15° of the start's,
+      builder (`grasping.refine_network.refine_plan`: 10 steps, the approach within 15° of the start's,
       no mesh) and ranked again. From SE(2) starts the ascent tilts the top-down approach and
       raises the simulator's q; from SE(3) starts, already along the estimated normal, it does
       not (docs/refinement.md, "Through the network").
@@ -44,9 +44,10 @@ import jax
 import numpy as np
 from scipy import ndimage
 
+from vacgrasp_jax._deprecation import rename_fields
 from vacgrasp_jax.grasping.collision import CollisionConfig, CollisionFilter
-from vacgrasp_jax.grasping.observe import SceneView
 from vacgrasp_jax.grasping.planning import plan_grasps
+from vacgrasp_jax.grasping.view import SceneView
 from vacgrasp_jax.types import Gripper
 
 __all__ = [
@@ -89,7 +90,7 @@ class RankedGrasps:
     """Grasps of one view, best first, in the world frame.
 
     Attributes:
-      points: (k, 3) contact points [m].
+      centers: (k, 3) contact points [m].
       approaches: (k, 3) unit approach directions (into the surface).
       scores: (k,) the policy's scores (q̂, Dex-Net's quality, q, …), descending.
       n_candidates: candidates that were scored (real ones: fewer when the mask is small).
@@ -97,7 +98,7 @@ class RankedGrasps:
       n_rejected: {reason: count} of the scored candidates the collision filter rejected.
     """
 
-    points: np.ndarray
+    centers: np.ndarray
     approaches: np.ndarray
     scores: np.ndarray
     n_candidates: int
@@ -106,7 +107,10 @@ class RankedGrasps:
 
     @property
     def empty(self) -> bool:
-        return self.points.shape[0] == 0
+        return self.centers.shape[0] == 0
+
+
+rename_fields(RankedGrasps, points="centers")
 
 
 class Policy(Protocol):
@@ -123,9 +127,9 @@ def _ranked(plan) -> RankedGrasps:
     host = jax.device_get(plan)
     keep = np.asarray(host.valid)
     return RankedGrasps(
-        points=np.asarray(host.points)[keep],
+        centers=np.asarray(host.centers)[keep],
         approaches=np.asarray(host.approaches)[keep],
-        scores=np.asarray(host.quality)[keep],
+        scores=np.asarray(host.scores)[keep],
         n_candidates=int(keep.sum()),
         seconds=plan.timings(),
     )
@@ -139,7 +143,7 @@ def collision_free(
     if config is None or grasps.empty:
         return grasps
     clock = time.perf_counter()
-    reasons = CollisionFilter.from_view(view, config).reasons(grasps.points, grasps.approaches)
+    reasons = CollisionFilter.from_view(view, config).reasons(grasps.centers, grasps.approaches)
     keep = reasons == ""
     kinds, counts = np.unique(reasons[~keep], return_counts=True)
     seconds = dict(grasps.seconds)
@@ -147,7 +151,7 @@ def collision_free(
     seconds["total"] = seconds.get("total", 0.0) + seconds["collision"]
     return dataclasses.replace(
         grasps,
-        points=grasps.points[keep],
+        centers=grasps.centers[keep],
         approaches=grasps.approaches[keep],
         scores=grasps.scores[keep],
         seconds=seconds,
@@ -185,7 +189,7 @@ class _Planned:
             map_stride=16,
         )
         if self.refine_top_k and plan.n_valid:
-            from vacgrasp_jax.grasping.refine import refine_plan
+            from vacgrasp_jax.grasping.refine_network import refine_plan
 
             clock = time.perf_counter()
             plan, result = refine_plan(
@@ -292,9 +296,9 @@ class _Center:
         free = collision_free(ranked, view, self.collision)
         return dataclasses.replace(
             free,
-            points=free.points[:1],
+            centers=free.centers[:1],
             approaches=free.approaches[:1],
-            scores=np.ones(min(1, len(free.points))),
+            scores=np.ones(min(1, len(free.centers))),
         )
 
 
@@ -310,7 +314,7 @@ def dexnet_score(result, config) -> np.ndarray:
     (a flatter, tighter ring first) orders the ties without reordering different qualities."""
     stretch = np.asarray(result.max_stretch, np.float64)  # inf (or large) where a vertex misses
     margin = np.clip(1.0 - stretch / config.stretch_limit, 0.0, 1.0)
-    return np.asarray(result.quality, np.float64) + DEXNET_TIE * margin
+    return np.asarray(result.scores, np.float64) + DEXNET_TIE * margin
 
 
 def _dexnet_scorer(config):
@@ -390,6 +394,6 @@ def suctionnet_array(grasps: RankedGrasps, camera_pose: np.ndarray) -> np.ndarra
     rotation = np.asarray(camera_pose, np.float64)[:3, :3]
     origin = np.asarray(camera_pose, np.float64)[:3, 3]
     normals = -np.asarray(grasps.approaches, np.float64) @ rotation
-    points = (np.asarray(grasps.points, np.float64) - origin) @ rotation
+    points = (np.asarray(grasps.centers, np.float64) - origin) @ rotation
     scores = np.asarray(grasps.scores, np.float64)[:, None]
     return np.concatenate([scores, normals, points], axis=1).astype(np.float32)

@@ -44,11 +44,10 @@ import math
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
 
-from vacgrasp_jax.geometry import frame_from_approach, map_chunks, normalize
+from vacgrasp_jax.geometry import check_grasps, frame_from_approach, map_chunks, normalize
 from vacgrasp_jax.sim.projection import project_pads
 from vacgrasp_jax.sim.quality import _from_pad
 from vacgrasp_jax.types import Gripper, Mesh, Settings
@@ -165,6 +164,18 @@ class RefineResult:
     best_step: jax.Array
     n_evaluations: int = struct.field(pytree_node=False, default=0)
 
+    def one(self) -> RefineResult:
+        """The result of one grasp: the B axis dropped (axis 1 of `history` and `admissible`)."""
+        return self.replace(
+            centers=self.centers[0],
+            approaches=self.approaches[0],
+            q=self.q[0],
+            q_start=self.q_start[0],
+            history=self.history[:, 0],
+            admissible=self.admissible[:, 0],
+            best_step=self.best_step[0],
+        )
+
 
 @functools.lru_cache(maxsize=16)
 def _adam(learning_rate: float) -> optax.GradientTransformation:
@@ -245,8 +256,9 @@ def refine_grasps(
 
     Args:
       mesh: the object (WCS, metres).
-      centers: (B, 3) start contact points [m] (on or near the surface).
-      approaches: (B, 3) start approaches, into the object (any length > 0).
+      centers: (B, 3) start contact points [m] (on or near the surface), or (3,) for one grasp
+        (the result's fields then lose their B axis).
+      approaches: (B, 3) or (3,) start approaches, into the object (any length > 0).
       steps: S gradient steps (≥ 0); every grasp gets S + 1 evaluations.
       gripper, settings: as for `grasp_quality` (roll 0).
       cone_angle: half-angle [rad] of the cone about the inward surface normal that the approach
@@ -261,23 +273,12 @@ def refine_grasps(
       `RefineResult`: the best admissible iterate of each grasp (the start when none beats it)
       and the q history.
     """
-    centers = jnp.asarray(centers, jnp.float32)
-    approaches = jnp.asarray(approaches, jnp.float32)
-    if centers.ndim != 2 or centers.shape[-1] != 3 or approaches.shape != centers.shape:
-        raise ValueError(
-            f"refine_grasps: centers and approaches must be (B, 3); got {centers.shape}, "
-            f"{approaches.shape}"
-        )
+    centers, approaches, single = check_grasps("refine_grasps", centers, approaches)
+    centers, approaches = jnp.asarray(centers), jnp.asarray(approaches)
     if int(steps) != steps or steps < 0:
         raise ValueError(f"refine_grasps: steps must be a non-negative integer, got {steps!r}")
     if not 0.0 < cone_angle < math.pi / 2:
         raise ValueError(f"refine_grasps: cone_angle must be in (0, π/2) rad, got {cone_angle}")
-    if not (
-        np.all(np.isfinite(np.asarray(centers))) and np.all(np.isfinite(np.asarray(approaches)))
-    ):
-        raise ValueError("refine_grasps: centers and approaches must be finite")
-    if np.any(np.linalg.norm(np.asarray(approaches), axis=-1) < 1e-12):
-        raise ValueError("refine_grasps: approaches must be non-zero")
     settings = settings.for_mesh(mesh)
     # One optimiser object per learning rate: it is a static argument of the compiled step.
     optimizer = optimizer or _adam(float(learning_rate))
@@ -311,7 +312,7 @@ def refine_grasps(
     keep = (best == 0)[:, None]
     best_c = jnp.where(keep, centers, best_c)
     best_d = jnp.where(keep, normalize(approaches), best_d)
-    return RefineResult(
+    result = RefineResult(
         centers=best_c,
         approaches=best_d,
         q=jnp.max(score, axis=0),
@@ -321,3 +322,4 @@ def refine_grasps(
         best_step=best,
         n_evaluations=int(steps) + 1,
     )
+    return result.one() if single else result

@@ -1,4 +1,4 @@
-"""The static camera of the clutter benchmark (`grasping.observe`)."""
+"""The static camera of the clutter benchmark (`grasping.view`)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import dataclasses
 import numpy as np
 import trimesh
 
-from vacgrasp_jax.grasping.observe import ViewConfig, observe_scene
 from vacgrasp_jax.grasping.scenes import Scene, SceneObject
+from vacgrasp_jax.grasping.view import ViewConfig, observe_scene
 
 # The tallest object a scene holds: the tallest YCB bench object (the Windex bottle, 0.270 m)
 # standing upright at the scenes' largest scale, 1.2.
