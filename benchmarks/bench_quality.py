@@ -632,6 +632,7 @@ def stages(args) -> None:
     from vacgrasp_jax import Gripper, Settings, grasp_quality, load_mesh, to_trimesh
     from vacgrasp_jax.geometry import frame_from_approach
     from vacgrasp_jax.sim import projection
+    from vacgrasp_jax.sim.budget import measured
     from vacgrasp_jax.sim.projection import project_pads, surface_profiles, walk_spokes
     from vacgrasp_jax.sim.qp import solve_weights
     from vacgrasp_jax.sim.wrench import grasp_matrix
@@ -643,7 +644,7 @@ def stages(args) -> None:
     gripper, settings = Gripper(), Settings()
     chunk = settings.batch_size
     n = max(chunk, args.grasps // chunk * chunk)  # whole chunks, as `_chunked` needs
-    mesh = load_mesh(files[name])
+    mesh = measured(load_mesh(files[name]))  # the budget grasp_quality would measure
     tm = to_trimesh(mesh)
     centers_np, approaches_np = sample_grasps(tm, n, seed=0)
     centers, approaches = jnp.asarray(centers_np, float), jnp.asarray(approaches_np, float)

@@ -42,6 +42,7 @@ sys.path.insert(0, str(ROOT))
 import jax.numpy as jnp  # noqa: E402
 
 from vacgrasp_jax import Gripper, Settings, load_folder, to_trimesh  # noqa: E402
+from vacgrasp_jax.sim.budget import measured  # noqa: E402
 from vacgrasp_jax.sim.refine import evaluate_grasps, refine_grasps  # noqa: E402
 from vacgrasp_jax.world.sampling import cone_directions, sample_surface_grasps  # noqa: E402
 
@@ -135,7 +136,7 @@ def main(argv=None) -> int:
     if not args.meshes.is_dir():
         print(f"bench_refine: no meshes at {args.meshes}", file=sys.stderr)
         return 2
-    meshes = load_folder(args.meshes)
+    meshes = {n: measured(m) for n, m in load_folder(args.meshes).items()}
     names = sorted(meshes)[: args.objects]
     settings = shared_settings([meshes[n] for n in names])
     print(

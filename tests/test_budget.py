@@ -12,17 +12,19 @@ import math
 import numpy as np
 import pytest
 
-from vacgrasp_jax import load_folder, to_trimesh
+from vacgrasp_jax import grasp_quality, load_folder, load_mesh, mesh_from_arrays, to_trimesh
 from vacgrasp_jax.sim import budget
 from vacgrasp_jax.sim.budget import (
     PROBE_GRASPS,
     budget_from_demand,
     first_pass_overflow,
     measure_demand,
+    measured,
     size_bucket,
+    with_budget,
 )
 from vacgrasp_jax.types import DEFAULT_LIMITS
-from vacgrasp_jax.world.objects import default_objects
+from vacgrasp_jax.world.objects import default_objects, make_object
 from vacgrasp_jax.world.sampling import sample_surface_grasps
 
 
@@ -69,9 +71,9 @@ def test_the_probe_counts_again_at_its_larger_limits_where_the_first_overflow(mo
 
 def test_first_pass_overflow_is_below_one_percent_on_every_fixture_mesh(ycb_fixture_dir):
     """64 grasps per mesh other than the probe's (another seed, within 20° of the normal, where
-    synthesis samples) fit the lists sized when the mesh was loaded, in batches of 32 (the kernel
-    flags exactly these, `test_projection`)."""
-    meshes = load_folder(ycb_fixture_dir)
+    synthesis samples) fit the lists measured for the mesh, in batches of 32 (the kernel flags
+    exactly these, `test_projection`)."""
+    meshes = {name: measured(mesh) for name, mesh in load_folder(ycb_fixture_dir).items()}
     report = {}
     for k, (name, mesh) in enumerate(meshes.items()):
         tm = to_trimesh(mesh)
@@ -84,6 +86,23 @@ def test_first_pass_overflow_is_below_one_percent_on_every_fixture_mesh(ycb_fixt
     assert all(rate <= 0.01 for _, rate in report.values()), report  # of 64 grasps: none
     # The lists follow the meshes: not every mesh gets the same sizes.
     assert len({budget for budget, _ in report.values()}) > 1, report
+
+
+def test_meshes_are_measured_where_quality_is_computed(tmp_path):
+    """Loading a file runs no kernel (no budget yet); where quality is first computed the mesh
+    gets the budget `with_budget` measures, the same whether it came from a file or from arrays
+    (which before got the global limits); `budget=False` keeps the global limits."""
+    tm = make_object("capsule")
+    tm.export(tmp_path / "capsule.obj")
+    loaded = load_mesh(tmp_path / "capsule.obj")
+    built = mesh_from_arrays(tm.vertices, tm.faces)
+    assert loaded.budget is None and built.budget is None
+    expected = with_budget(built).budget
+    assert measured(loaded).budget == measured(built).budget == expected
+    grasp_quality(built, [0.0, 0.0, 0.05], [0.0, 0.0, -1.0])
+    assert expected in budget._MEASURED.values()
+    fixed = load_mesh(tmp_path / "capsule.obj", budget=False)
+    assert fixed.budget == DEFAULT_LIMITS and measured(fixed).budget == DEFAULT_LIMITS
 
 
 if __name__ == "__main__":

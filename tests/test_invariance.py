@@ -48,7 +48,9 @@ def in_bucket(surface: trimesh.Trimesh):
     joined = trimesh.util.concatenate(parts)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", MeshWarning)
-        mesh = mesh_from_arrays(joined.vertices, joined.faces)
+        # The default list sizes: one program for every surface of the bucket (the budget only
+        # sizes lists, `test_budget`).
+        mesh = mesh_from_arrays(joined.vertices, joined.faces, budget=False)
     assert mesh.n_faces == BUCKET, len(joined.faces)
     return mesh
 

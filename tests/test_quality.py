@@ -59,7 +59,9 @@ def in_bucket(surface: trimesh.Trimesh) -> object:
     joined = trimesh.util.concatenate(parts)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", MeshWarning)  # sphere caps are open surfaces
-        mesh = mesh_from_arrays(joined.vertices, joined.faces)
+        # The default list sizes: one program for every surface of the bucket (the budget only
+        # sizes lists, `test_budget`).
+        mesh = mesh_from_arrays(joined.vertices, joined.faces, budget=False)
     assert mesh.n_faces == BUCKET, len(joined.faces)
     return mesh
 

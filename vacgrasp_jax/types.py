@@ -183,8 +183,8 @@ class Settings:
         Each is a grasp's share: a batch's grasps share one list of B times it, filled grasp
         after grasp, so a grasp may need more where the others need less (grasps alike in one
         batch, e.g. many rolls of one contact on a dense spot, are more often redone). The three
-        default to None: sized from the mesh (`Mesh.budget`, measured when a mesh file is
-        loaded, see `budget`), else `DEFAULT_LIMITS`. A number given here wins.
+        default to None: sized from the mesh (`Mesh.budget`, measured where quality is first
+        computed, see `budget.measured`), else `DEFAULT_LIMITS`. A number given here wins.
       fallback_factor: a grasp that overflows one of the three limits is recomputed with all of them
         this many times larger; only if that overflows too is `overflow` set.
       batch_size: grasps evaluated together inside `lax.map` for batched calls.

@@ -116,7 +116,7 @@ def _embedded_mesh(name: str):
     from vacgrasp_jax.world.objects import make_object
 
     tm = make_object(name)
-    return tm, mesh_from_arrays(tm.vertices, tm.faces, units="m", name=name)
+    return tm, mesh_from_arrays(tm.vertices, tm.faces, units="m", name=name, budget=False)
 
 
 def _resolve_mesh(spec: str, units: str):

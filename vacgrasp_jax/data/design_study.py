@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from vacgrasp_jax.data.config import load_config
+from vacgrasp_jax.sim.budget import measured
 from vacgrasp_jax.sim.design import check_bounds, mean_quality, optimize_design
 from vacgrasp_jax.types import Gripper, GripperParams, Settings
 
@@ -98,7 +99,7 @@ def run_design(config: DesignConfig, out) -> dict:
     else:
         found = load_folder(config.meshes)
     names = sorted(found)[: config.objects]
-    meshes = [found[n] for n in names]
+    meshes = [measured(found[n]) for n in names]
     buckets = {m.n_faces for m in meshes}
     cone = math.radians(config.cone_angle_deg)
     grasps = [

@@ -6,8 +6,7 @@ batch (its limit per grasp times the batch size, filled grasp after grasp). What
 the face density within the pad's reach: a 5 cm Duplo brick scanned with 16k faces puts its whole
 mesh inside the pad's cylinder, a cracker box of the same face count a fraction of it. Global sizes
 either overflow on small dense meshes (every overflowing grasp is computed again, 4× larger) or
-waste work on large sparse ones. `with_budget` measures the demand of a mesh once, when it is
-loaded: the list sizes of `probe_grasps` random grasps (approach within 30° of the inward normal,
+waste work on large sparse ones. `with_budget` measures the demand of a mesh: the list sizes of `probe_grasps` random grasps (approach within 30° of the inward normal,
 wider than the usual 15–20° sampling cones), at generous limits, by the projection kernel itself.
 As a batch shares its lists, each limit is a share, not the worst grasp's need: the mean demand
 plus `SPREAD` standard errors of the mean of a batch of `Settings.batch_size` random grasps (a
@@ -16,12 +15,19 @@ not fit is recomputed at the fallback's limits), rounded up to a bucket 2ᵏ or 
 meshes still share compiles (one program per face bucket and budget) while no list is more than
 1.5× the size it needs. On the YCB bench meshes the worst of 256 grasps needs 1.2–5.8× the mean
 (median 1.8) of clusters, 1.3–4.4× of crossings and 1.0–2.2× of samples.
+
+Where quality is computed (`grasp_quality`, `grasp_details`, `grasp_quality_reference`,
+`refine_grasps`), a mesh without a budget gets one measured (`measured`), once per mesh content in
+a process, whether it was loaded from a file or built from arrays (`budget=False` there, and the
+embedded objects, keep `DEFAULT_LIMITS`); a mesh passed into a caller's `jit` as an argument
+cannot be measured there, so measure it before (`measured(mesh)`), or it runs at `DEFAULT_LIMITS`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import math
 
 import jax
@@ -141,11 +147,28 @@ def with_budget(
     return dataclasses.replace(mesh, budget=budget_from_demand(demand, max(n_clusters, 1)))
 
 
+# Budgets measured by `measured`, by the mesh's content.
+_MEASURED: dict[bytes, tuple[int, int, int]] = {}
+
+
+def measured(mesh: Mesh) -> Mesh:
+    """`mesh` with a budget: its own, else one measured by `with_budget` for the default pad
+    (once per mesh content in a process), else, where the mesh is traced (no values to probe), as
+    it is (`DEFAULT_LIMITS`)."""
+    if mesh.budget is not None or isinstance(mesh.triangles, jax.core.Tracer):
+        return mesh
+    key = hashlib.blake2b(np.asarray(mesh.triangles).tobytes(), digest_size=16).digest()
+    if key not in _MEASURED:
+        _MEASURED[key] = with_budget(mesh).budget
+    return dataclasses.replace(mesh, budget=_MEASURED[key])
+
+
 __all__ = [
     "DEFAULT_LIMITS",
     "budget_from_demand",
     "first_pass_overflow",
     "measure_demand",
+    "measured",
     "size_bucket",
     "with_budget",
 ]

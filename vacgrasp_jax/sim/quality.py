@@ -10,6 +10,7 @@ import numpy as np
 from flax import struct
 
 from vacgrasp_jax.geometry import map_chunks
+from vacgrasp_jax.sim.budget import measured
 from vacgrasp_jax.sim.pad import sealed_radius
 from vacgrasp_jax.sim.projection import project_pad, project_pads
 from vacgrasp_jax.sim.qp import QPSolution, elastic_value, quality_from_value, solve_weights
@@ -230,6 +231,7 @@ def grasp_quality(
     devices, which run at once (on a CPU presented as several devices, `devices.use_cpu_cores`,
     the cores share the work); the results are the same bits as on one device.
     """
+    mesh = measured(mesh)
     batched, center, approach, roll = _as_batch(center, approach, roll)
     if not batched:
         center, approach, roll = center[None], approach[None], roll[None]
@@ -267,6 +269,7 @@ def grasp_details(
 ) -> GraspDetails:
     """All intermediate stages of one grasp: pad in contact, triangles, G, W, and the result."""
     grasp = tuple(jnp.asarray(x, float) for x in (center, approach, roll))
+    mesh = measured(mesh)
     settings = settings.for_mesh(mesh)
     if _tracing(mesh, grasp):
         return _details_jit(mesh, *grasp, gripper, settings, fallback=True)

@@ -21,6 +21,7 @@ import jax
 import numpy as np
 from scipy import sparse
 
+from vacgrasp_jax.sim.budget import measured
 from vacgrasp_jax.sim.pad import sealed_radius
 from vacgrasp_jax.sim.projection import project_pads
 from vacgrasp_jax.sim.qp import IDEAL_WRENCH, violation_weights, wrench_limits
@@ -118,6 +119,7 @@ def grasp_quality_reference(
     settings: Settings = Settings(),
 ) -> GraspResult:
     """`grasp_quality` with the QP solved exactly by Clarabel (NumPy result, not differentiable)."""
+    mesh = measured(mesh)
     batched, center, approach, roll = _as_batch(center, approach, roll)
     if not batched:
         center, approach, roll = center[None], approach[None], roll[None]

@@ -48,6 +48,7 @@ import optax
 from flax import struct
 
 from vacgrasp_jax.geometry import check_grasps, frame_from_approach, map_chunks, normalize
+from vacgrasp_jax.sim.budget import measured
 from vacgrasp_jax.sim.projection import project_pads
 from vacgrasp_jax.sim.quality import _from_pad
 from vacgrasp_jax.types import Gripper, Mesh, Settings
@@ -279,6 +280,7 @@ def refine_grasps(
         raise ValueError(f"refine_grasps: steps must be a non-negative integer, got {steps!r}")
     if not 0.0 < cone_angle < math.pi / 2:
         raise ValueError(f"refine_grasps: cone_angle must be in (0, π/2) rad, got {cone_angle}")
+    mesh = measured(mesh)
     settings = settings.for_mesh(mesh)
     # One optimiser object per learning rate: it is a static argument of the compiled step.
     optimizer = optimizer or _adam(float(learning_rate))

@@ -22,7 +22,7 @@ import numpy as np
 import trimesh
 
 from vacgrasp_jax.errors import VacgraspError
-from vacgrasp_jax.types import CLUSTER_SIZE, Mesh
+from vacgrasp_jax.types import CLUSTER_SIZE, DEFAULT_LIMITS, Mesh
 
 __all__ = [
     "MESH_SUFFIXES",
@@ -86,6 +86,7 @@ def mesh_from_arrays(
     faces: np.ndarray,
     units: str = "m",
     name: str = "<arrays>",
+    budget: bool = True,
 ) -> Mesh:
     """Validate a vertex/face mesh and pack it into a padded `Mesh` [m].
 
@@ -94,6 +95,10 @@ def mesh_from_arrays(
       faces: (n_faces, 3) integer vertex indices.
       units: "m" or "mm"; millimetre meshes are scaled by 1e-3.
       name: source named in error and warning messages.
+      budget: True: the projection's list sizes are measured where quality is first computed
+        (`sim.budget.measured`, ~0.1 s a mesh after a first compile, and a compile of the kernel
+        per budget); False: the mesh uses `types.DEFAULT_LIMITS`, never measured (one program
+        for every such mesh of a face bucket).
 
     Returns:
       `Mesh` with `bucket_size(n_kept)` faces; zero-area faces are dropped.
@@ -106,7 +111,8 @@ def mesh_from_arrays(
       MeshWarning: the mesh is not watertight (it is still returned).
     """
     vertices, faces = _validate(vertices, faces, units, name)
-    return _pack(vertices[faces])
+    mesh = _pack(vertices[faces])
+    return mesh if budget else mesh.replace(budget=DEFAULT_LIMITS)
 
 
 def load_mesh(path: str | Path, units: str = "m", budget: bool = True) -> Mesh:
@@ -117,20 +123,14 @@ def load_mesh(path: str | Path, units: str = "m", budget: bool = True) -> Mesh:
     Args:
       path: mesh file.
       units: "m" or "mm", the unit of the file's coordinates.
-      budget: measure the projection's list sizes for this mesh (`budget.with_budget`, ~0.4 s
-        after a first compile); without, the mesh uses `types.DEFAULT_LIMITS`.
+      budget: as for `mesh_from_arrays`.
 
     Raises:
       MeshError: missing or unreadable file, a file with no triangle mesh in it, or any failure of
         `mesh_from_arrays`'s validation.
     """
     vertices, faces = _read_arrays(Path(path))
-    mesh = mesh_from_arrays(vertices, faces, units=units, name=str(path))
-    if budget:
-        from vacgrasp_jax.sim.budget import with_budget
-
-        mesh = with_budget(mesh)
-    return mesh
+    return mesh_from_arrays(vertices, faces, units=units, name=str(path), budget=budget)
 
 
 def load_trimesh(path: str | Path, units: str = "m") -> trimesh.Trimesh:
@@ -183,7 +183,7 @@ def load_folder(
       units: "m" or "mm", applied to every file.
       on_error: "raise" re-raises the first file's MeshError; "skip" warns (MeshWarning naming the
         file) and goes on.
-      budget: measure each mesh's list sizes (see `load_mesh`).
+      budget: as for `load_mesh`.
 
     Returns:
       name -> `Mesh`, sorted by name.

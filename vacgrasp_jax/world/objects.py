@@ -482,7 +482,10 @@ def _default_meshes() -> tuple[tuple[str, Mesh], ...]:
     meshes = []
     for name in OBJECT_NAMES:
         mesh = make_object(name)
-        meshes.append((name, mesh_from_arrays(mesh.vertices, mesh.faces, units="m", name=name)))
+        # Coarse (2k–8k faces, at most 435 clusters): the default list sizes, one program per
+        # face bucket for all of them, as before budgets were measured where quality is computed.
+        packed = mesh_from_arrays(mesh.vertices, mesh.faces, units="m", name=name, budget=False)
+        meshes.append((name, packed))
     return tuple(meshes)
 
 
