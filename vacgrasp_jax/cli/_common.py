@@ -150,11 +150,11 @@ def _resolve_mesh(spec: str, units: str):
 
 def _writable_dir(path: Path, what: str) -> Path:
     """Create `path` (and parents) if needed and check that files can be written in it."""
-    from vacgrasp_jax.data.dataset import DatasetError, writable_folder
+    from vacgrasp_jax.files import FolderError, writable_folder
 
     try:
         return writable_folder(path)
-    except DatasetError as error:
+    except FolderError as error:
         raise CliError(f"{what} {error}") from None
 
 

@@ -259,6 +259,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         )  # fmt: skip
     except ValueError as error:
         raise CliError(str(error)) from None
+    from vacgrasp_jax.files import write_json
     from vacgrasp_jax.viz import plot_plan
     from vacgrasp_jax.world.camera import Camera
 
@@ -277,7 +278,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         "grasps": grasps,
         "seconds": plan.timings(),
     }
-    (out / "grasps.json").write_text(json.dumps(report, indent=2) + "\n")
+    write_json(out / "grasps.json", report)
     camera = Camera(width=depth.shape[1], height=depth.shape[0], fx=fx, fy=fy, cx=cx, cy=cy)
     plot_plan(depth, plan, camera, path=out / "plan.png", title=Path(args.depth).name)
     if grasps:

@@ -199,6 +199,7 @@ def _object_seed(seed: int, name: str) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     import jax
 
+    from vacgrasp_jax.files import write_json
     from vacgrasp_jax.sim.quality import grasp_quality
     from vacgrasp_jax.types import Gripper, Settings
     from vacgrasp_jax.viz import plot_grasp
@@ -291,7 +292,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         "total_s": total,
         "objects": records,
     }
-    (out / "results.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_json(out / "results.json", summary)
 
     print(
         f"vacgrasp demo: {args.grasps} grasps per object, approach cone {DEMO_CONE_DEG:g}°, "

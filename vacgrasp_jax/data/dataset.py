@@ -76,7 +76,6 @@ import json
 import math
 import os
 import re
-import tempfile
 import time
 import warnings
 import zipfile
@@ -88,6 +87,13 @@ from typing import Any
 import numpy as np
 
 from vacgrasp_jax.errors import VacgraspError
+from vacgrasp_jax.files import (
+    FolderError,
+    atomic_write_bytes,
+    canonical_json,
+    remove_temp_files,
+    writable_folder,
+)
 from vacgrasp_jax.types import PATCH_SIZE, Q_MIN
 
 try:  # POSIX only; without it (Windows) the single-writer lock is not enforced.
@@ -110,14 +116,12 @@ __all__ = [
     "DatasetWriter",
     "FieldSpec",
     "UnitInfo",
-    "atomic_write_bytes",
     "decode_shard",
     "empty_records",
     "encode_shard",
     "estimate_dataset_bytes",
     "open_dataset",
     "shard_overhead_bytes",
-    "writable_folder",
 ]
 
 FORMAT = "vacgrasp-grasp-dataset"
@@ -133,7 +137,6 @@ DEFAULT_FIELDS = ("patch", "q")
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 _ZIP_ATTR = 0o100644 << 16
 _ZIP_UNIX = 3
-_TMP_SUFFIX = ".tmp"
 _SPLIT_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 
 
@@ -365,101 +368,6 @@ def estimate_dataset_bytes(n_records: int, records_per_unit: int) -> int:
     return n_records * RECORD_BYTES + n_units * shard_overhead_bytes()
 
 
-# ---------------------------------------------------------------------------------------------------
-# Atomic files.
-
-
-def _fsync_dir(path: Path) -> None:
-    # Make a rename durable; not possible (or needed) everywhere.
-    with contextlib.suppress(OSError, AttributeError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def writable_folder(path: str | Path) -> Path:
-    """Create the folder `path` (and parents) if needed and check that files can be written in it.
-
-    Raises:
-      DatasetError: `path` is a file, or the folder cannot be created or written.
-    """
-    path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise DatasetError(f"{path}: exists and is not a folder")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        # os.access is unreliable (root, ACLs, read-only mounts): try to write for real.
-        with tempfile.TemporaryFile(dir=path):
-            pass
-    except OSError as error:
-        raise DatasetError(f"{path}: not writable ({error.strerror or error})") from None
-    return path
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write `data` to `path` so that readers (and a crash) see the old file or the new, never a part.
-
-    The data go to `.<name>.<random>.tmp` in the same folder, are fsynced, and replace `path`
-    with `os.replace`; the folder is fsynced after.
-    """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=_TMP_SUFFIX)
-    try:
-        with os.fdopen(fd, "wb") as file:
-            file.write(data)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    _fsync_dir(path.parent)
-
-
-def json_safe(value: Any) -> Any:
-    """JSON data from nested mappings and sequences of NumPy scalars and arrays, paths and numbers;
-    NaN and infinities become None (JSON has neither)."""
-    if isinstance(value, Mapping):
-        return {str(k): json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_safe(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return json_safe(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, Path):
-        return str(value)
-    return value
-
-
-def write_json(path: str | Path, data: Any, *, sort_keys: bool = False) -> None:
-    """Write `data` (through `json_safe`) to `path` atomically, creating its folder."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(json_safe(data), indent=2, sort_keys=sort_keys) + "\n"
-    atomic_write_bytes(path, text.encode())
-
-
-def _remove_temp_files(folder: Path) -> None:
-    if not folder.is_dir():
-        return
-    for entry in folder.iterdir():
-        if entry.name.startswith(".") and entry.name.endswith(_TMP_SUFFIX) and entry.is_file():
-            with contextlib.suppress(OSError):
-                entry.unlink()
-
-
-def _canonical_json(value: Any) -> bytes:
-    return (
-        json.dumps(value, sort_keys=True, indent=1, ensure_ascii=True, allow_nan=False) + "\n"
-    ).encode()
-
-
 def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
@@ -613,7 +521,7 @@ class DatasetWriter:
                 + "\n"
             ).encode()
             self._config = json.loads(self._config_bytes)
-            self._metadata = json.loads(_canonical_json(dict(metadata or {})))
+            self._metadata = json.loads(canonical_json(dict(metadata or {})))
         except (TypeError, ValueError) as error:
             raise DatasetError(
                 f"{self.path}: config/metadata not JSON-serialisable ({error})"
@@ -626,7 +534,7 @@ class DatasetWriter:
             self._complete = False
             self._load_existing(verify_existing)
             (self.path / SHARD_DIR).mkdir(exist_ok=True)
-            _remove_temp_files(self.path / SHARD_DIR)
+            remove_temp_files(self.path / SHARD_DIR)
             if self._read_bytes(CONFIG_NAME) != self._config_bytes:
                 atomic_write_bytes(self.path / CONFIG_NAME, self._config_bytes)
             self._written_manifest = self._read_bytes(MANIFEST_NAME)
@@ -639,7 +547,10 @@ class DatasetWriter:
     # --- opening -------------------------------------------------------------------------------
 
     def _open_folder(self) -> None:
-        path = writable_folder(self.path)
+        try:
+            path = writable_folder(self.path)
+        except FolderError as error:
+            raise DatasetError(str(error)) from None
         if fcntl is not None:
             fd = os.open(path, os.O_RDONLY)
             try:
@@ -650,7 +561,7 @@ class DatasetWriter:
                     f"{path}: another process is writing this dataset (folder lock held)"
                 ) from None
             self._lock_fd = fd
-        _remove_temp_files(path)
+        remove_temp_files(path)
 
     def _read_bytes(self, name: str) -> bytes | None:
         try:
@@ -820,7 +731,7 @@ class DatasetWriter:
 
     def flush(self) -> None:
         """Rewrite the manifest (atomically) if it changed."""
-        data = _canonical_json(self.manifest())
+        data = canonical_json(self.manifest())
         if data != self._written_manifest:
             atomic_write_bytes(self.path / MANIFEST_NAME, data)
             self._written_manifest = data

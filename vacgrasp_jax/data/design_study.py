@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from vacgrasp_jax.data.config import load_config
+from vacgrasp_jax.files import write_json
 from vacgrasp_jax.sim.budget import measured
 from vacgrasp_jax.sim.design import check_bounds, mean_quality, optimize_design
 from vacgrasp_jax.types import Gripper, GripperParams, Settings
@@ -83,7 +84,6 @@ def run_design(config: DesignConfig, out) -> dict:
     """Run the design experiment: grid of mean q over (r_v, r_G), the gradient path from the
     start, finite-difference checks of the gradient at the start; writes `design.png`,
     `design.json` and the resolved `config.json` to `out`. Returns the JSON record."""
-    import json
     import time
 
     from vacgrasp_jax.world.meshes import load_folder, to_trimesh
@@ -92,7 +92,7 @@ def run_design(config: DesignConfig, out) -> dict:
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
+    write_json(out / "config.json", dataclasses.asdict(config))
     t0 = time.perf_counter()
     if config.meshes == "embedded":
         found = dict(default_objects())
@@ -192,7 +192,7 @@ def run_design(config: DesignConfig, out) -> dict:
         "start_central_difference": fd,
         "seconds": {"grid": t_grid, "path": t_path},
     }
-    (out / "design.json").write_text(json.dumps(record, indent=2))
+    write_json(out / "design.json", record)
     _plot_design(
         axis_v, axis_g, grid, path, out / "design.png", len(names), config.grasps_per_object
     )

@@ -39,8 +39,8 @@ import numpy as np
 
 from vacgrasp_jax._deprecation import warn
 from vacgrasp_jax.data.config import ConfigError, config_to_dict, load_config
-from vacgrasp_jax.data.dataset import atomic_write_bytes, write_json
 from vacgrasp_jax.errors import VacgraspError
+from vacgrasp_jax.files import atomic_write_bytes, write_json
 from vacgrasp_jax.grasping.collision import CollisionConfig
 from vacgrasp_jax.grasping.judge import JudgeConfig
 from vacgrasp_jax.grasping.loop import Env, RoundConfig, RoundResult, run_round

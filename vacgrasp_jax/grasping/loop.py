@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from vacgrasp_jax.data.dataset import json_safe
+from vacgrasp_jax.files import json_safe
 from vacgrasp_jax.grasping.judge import JudgeConfig, JudgeWorld
 from vacgrasp_jax.grasping.policies import Policy
 from vacgrasp_jax.grasping.scenes import Scene, remove_object

@@ -31,8 +31,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
 
-from vacgrasp_jax.data.dataset import write_json
 from vacgrasp_jax.errors import VacgraspError
+from vacgrasp_jax.files import write_json
 from vacgrasp_jax.learn.models import ModelConfig, abstract_model
 from vacgrasp_jax.world.patches import rotate_patches
 

@@ -61,7 +61,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from vacgrasp_jax.data.config import SynthesisConfig, config_from_dict
-from vacgrasp_jax.data.dataset import Dataset, json_safe, open_dataset
+from vacgrasp_jax.data.dataset import Dataset, open_dataset
 from vacgrasp_jax.data.synthesis import (
     Synthesizer,
     Unit,
@@ -70,6 +70,7 @@ from vacgrasp_jax.data.synthesis import (
     load_objects,
     plan_units,
 )
+from vacgrasp_jax.files import json_safe
 from vacgrasp_jax.geometry import frame_from_approach, vertical_ray_heights
 from vacgrasp_jax.learn.checkpoint import Predictor, load_model
 from vacgrasp_jax.learn.models import class_activation_map, count_params

@@ -314,12 +314,12 @@ def run_experiment(
     Returns the `TrainResult` per network. The resolved experiment is saved as
     `out_dir/experiment.json`.
     """
-    from vacgrasp_jax.data.dataset import _canonical_json, atomic_write_bytes
+    from vacgrasp_jax.files import atomic_write_bytes, canonical_json
     from vacgrasp_jax.learn.models import model_config
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out_dir / "experiment.json", _canonical_json(config_to_dict(experiment)))
+    atomic_write_bytes(out_dir / "experiment.json", canonical_json(config_to_dict(experiment)))
     stream = _stream(experiment)
     validation = stream.validation()
     results = {}

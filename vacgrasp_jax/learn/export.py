@@ -27,8 +27,8 @@ from typing import Any
 import numpy as np
 from flax import nnx
 
-from vacgrasp_jax.data.dataset import atomic_write_bytes
 from vacgrasp_jax.errors import VacgraspError
+from vacgrasp_jax.files import atomic_write_bytes
 from vacgrasp_jax.learn.checkpoint import Predictor
 from vacgrasp_jax.learn.models import (
     CBAM,
