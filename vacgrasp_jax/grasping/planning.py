@@ -492,14 +492,10 @@ def plan_grasps(
         quality = jnp.reshape(jnp.asarray(scorer(centers, approaches, patches)), (-1,))
         quality = quality.astype(jnp.float32)
     else:
+        from vacgrasp_jax.learn.checkpoint import predict_batched
+
         predict: Callable = getattr(predictor, "predict", predictor)
-        n_pad = -(-n_candidates // batch_size) * batch_size
-        pad = ((0, n_pad - n_candidates), (0, 0), (0, 0), (0, 0))
-        padded = jnp.pad(patches, pad, mode="edge")
-        batch = min(batch_size, n_pad)
-        quality = jnp.concatenate(
-            [jnp.reshape(predict(padded[i : i + batch]), (-1,)) for i in range(0, n_pad, batch)]
-        )[:n_candidates].astype(jnp.float32)
+        quality = jnp.asarray(predict_batched(predict, patches, batch_size))
     lap("predict", quality)
 
     ranked = _rank(

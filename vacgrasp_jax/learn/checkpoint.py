@@ -345,19 +345,26 @@ class Predictor:
         return _pure_apply(self._forward), (self._params, self._batch_stats)
 
     def predict_numpy(self, patches: np.ndarray, batch_size: int = 1024) -> np.ndarray:
-        """q̂ for any number of patches in fixed-size chunks (one compilation); a NumPy array."""
-        patches = np.asarray(patches, np.float32)
-        n = len(patches)
-        out = np.empty(n, np.float32)
-        for start in range(0, n, batch_size):
-            chunk = patches[start : start + batch_size]
-            size = len(chunk)
-            if size < batch_size and n > batch_size:
-                chunk = np.concatenate(
-                    [chunk, np.zeros((batch_size - size,) + chunk.shape[1:], chunk.dtype)]
-                )
-            out[start : start + size] = np.asarray(self.predict(chunk))[:size]
-        return out
+        """q̂ for any number of patches in batches of one size (`predict_batched`)."""
+        return predict_batched(self.predict, patches, batch_size)
+
+
+def predict_batched(predict: Callable, patches, batch_size: int) -> np.ndarray:
+    """q̂ (N,) float32 of N patches (N, 3, 24, 24) through `predict`, `batch_size` at a time, the
+    last batch padded with zero patches: every call is of one shape, so one compiled program
+    serves any N (a patch's q̂ does not depend on the others in its batch, eval mode)."""
+    patches = np.asarray(patches, np.float32)
+    n = len(patches)
+    out = np.empty(n, np.float32)
+    for start in range(0, n, batch_size):
+        chunk = patches[start : start + batch_size]
+        size = len(chunk)
+        if size < batch_size:
+            chunk = np.concatenate(
+                [chunk, np.zeros((batch_size - size, *chunk.shape[1:]), np.float32)]
+            )
+        out[start : start + size] = np.reshape(np.asarray(predict(chunk)), -1)[:size]
+    return out
 
 
 @dataclasses.dataclass(frozen=True)

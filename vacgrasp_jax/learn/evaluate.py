@@ -72,7 +72,7 @@ from vacgrasp_jax.data.synthesis import (
 )
 from vacgrasp_jax.files import json_safe
 from vacgrasp_jax.geometry import frame_from_approach, vertical_ray_heights
-from vacgrasp_jax.learn.checkpoint import Predictor, load_model
+from vacgrasp_jax.learn.checkpoint import Predictor, load_model, predict_batched
 from vacgrasp_jax.learn.models import class_activation_map, count_params
 from vacgrasp_jax.types import Q_MIN, Gripper, Mesh
 from vacgrasp_jax.world.camera import look_at, scene_triangles
@@ -329,17 +329,7 @@ def resynthesize(
 
 def _predict(predictor: Predictor, patches: np.ndarray, batch: int = _EVAL_BATCH) -> np.ndarray:
     """q̂ for any number of patches, always in padded batches of `batch` (one compile)."""
-    patches = np.asarray(patches, np.float32)
-    n = len(patches)
-    out = np.empty(n, np.float32)
-    for start in range(0, n, batch):
-        chunk = patches[start : start + batch]
-        size = len(chunk)
-        if size < batch:
-            pad = np.zeros((batch - size, *chunk.shape[1:]), np.float32)
-            chunk = np.concatenate([chunk, pad])
-        out[start : start + size] = np.asarray(predictor.predict(chunk))[:size]
-    return out
+    return predict_batched(predictor.predict, patches, batch)
 
 
 @functools.lru_cache(maxsize=16)
