@@ -12,7 +12,7 @@ PACKAGE = Path(vacgrasp_jax.__file__).parent
 # Lowest first; the root modules that are plumbing share the ground floor.
 LAYERS = {
     "_deprecation": 0, "types": 0, "errors": 0, "files": 0, "geometry": 0, "cache": 0,
-    "devices": 0,
+    "devices": 0, "demo": 3,
     "world": 1, "sim": 2, "data": 3, "viz": 3, "learn": 4, "grasping": 5, "cli": 6,
     "__init__": 7, "__main__": 7,
 }  # fmt: skip

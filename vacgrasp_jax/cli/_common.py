@@ -112,11 +112,9 @@ def _object_names(text: str | None) -> list[str]:
 
 def _embedded_mesh(name: str):
     """(trimesh, Mesh) of one embedded object, built alone (faster than the whole default set)."""
-    from vacgrasp_jax.world.meshes import mesh_from_arrays
-    from vacgrasp_jax.world.objects import make_object
+    from vacgrasp_jax.world.objects import embedded_mesh
 
-    tm = make_object(name)
-    return tm, mesh_from_arrays(tm.vertices, tm.faces, units="m", name=name, budget=False)
+    return embedded_mesh(name)
 
 
 def _resolve_mesh(spec: str, units: str):
@@ -243,21 +241,6 @@ def _experiment_arguments(
 # Result formatting.
 
 
-def _result_dict(result) -> dict[str, Any]:
-    """A `GraspResult` (unbatched) as plain JSON types, SI units (areas in m²)."""
-    return {
-        "q": float(result.q),
-        "feasible": bool(result.feasible),
-        "pressure": float(result.pressure),
-        "contact_area": float(result.contact_area),
-        "vacuum_area": float(result.vacuum_area),
-        "n_contact": int(result.n_contact),
-        "wrench": [float(x) for x in np.asarray(result.wrench)],
-        "violation": float(result.violation),
-        "overflow": bool(result.overflow),
-    }
-
-
 def _format_result(info: dict[str, Any]) -> str:
     wrench = ", ".join(f"{x:+.4f}" for x in info["wrench"])
     rows = [
@@ -300,9 +283,3 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
             )
         )
     return "\n".join(lines)
-
-
-def _dataclass_dict(value) -> dict[str, Any]:
-    import dataclasses
-
-    return {f.name: getattr(value, f.name) for f in dataclasses.fields(value)}

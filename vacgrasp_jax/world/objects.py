@@ -26,7 +26,7 @@ import trimesh
 from vacgrasp_jax.types import Mesh
 from vacgrasp_jax.world.meshes import mesh_from_arrays
 
-__all__ = ["MAX_EDGE", "OBJECT_NAMES", "default_objects", "make_object"]
+__all__ = ["MAX_EDGE", "OBJECT_NAMES", "default_objects", "embedded_mesh", "make_object"]
 
 MAX_EDGE = 0.006
 # Point spacing of the constructions [m]; below MAX_EDGE so that few diagonals need a split.
@@ -477,16 +477,22 @@ def make_object(name: str) -> trimesh.Trimesh:
     return _BUILDERS[name]()
 
 
+def embedded_mesh(name: str) -> tuple[trimesh.Trimesh, Mesh]:
+    """One embedded object built alone (faster than the whole default set), as a trimesh and as
+    the `Mesh` `default_objects` holds.
+
+    Raises:
+      KeyError: `name` is not in `OBJECT_NAMES`.
+    """
+    tm = make_object(name)
+    # Coarse (2k–8k faces, at most 435 clusters): the default list sizes, one program per face
+    # bucket for all of them, as before budgets were measured where quality is computed.
+    return tm, mesh_from_arrays(tm.vertices, tm.faces, units="m", name=name, budget=False)
+
+
 @functools.lru_cache(maxsize=1)
 def _default_meshes() -> tuple[tuple[str, Mesh], ...]:
-    meshes = []
-    for name in OBJECT_NAMES:
-        mesh = make_object(name)
-        # Coarse (2k–8k faces, at most 435 clusters): the default list sizes, one program per
-        # face bucket for all of them, as before budgets were measured where quality is computed.
-        packed = mesh_from_arrays(mesh.vertices, mesh.faces, units="m", name=name, budget=False)
-        meshes.append((name, packed))
-    return tuple(meshes)
+    return tuple((name, embedded_mesh(name)[1]) for name in OBJECT_NAMES)
 
 
 def default_objects() -> dict[str, Mesh]:
