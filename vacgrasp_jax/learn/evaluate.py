@@ -70,7 +70,7 @@ from vacgrasp_jax.data.synthesis import (
     load_objects,
     plan_units,
 )
-from vacgrasp_jax.files import json_safe
+from vacgrasp_jax.files import json_safe, write_json
 from vacgrasp_jax.geometry import frame_from_approach, vertical_ray_heights
 from vacgrasp_jax.learn.checkpoint import Predictor, load_model, predict_batched
 from vacgrasp_jax.learn.models import class_activation_map, count_params
@@ -426,6 +426,63 @@ def _padded(rows: np.ndarray, multiple: int) -> np.ndarray:
     return np.concatenate([rows, np.repeat(rows[-1:], extra, axis=0)]) if extra else rows
 
 
+def _map_object(dataset: Dataset, names: list[str], object_name: str | None):
+    """The map's object (default: the first test object) and its pose in its first test unit."""
+    first_of: dict[int, int] = {}
+    for unit in sorted(dataset.units, key=lambda u: u.unit):
+        obj = int(dataset.load_unit(unit.unit, ("object_id",))["object_id"][0])
+        first_of.setdefault(obj, unit.unit)
+    if object_name is None:
+        object_id = min(first_of, key=first_of.get)
+    else:
+        if object_name not in names:
+            raise ValueError(f"map object {object_name!r} is not in the dataset ({names})")
+        object_id = names.index(object_name)
+        if object_id not in first_of:
+            raise ValueError(f"map object {object_name!r} has no {dataset.split!r} units")
+    records = dataset.load_unit(first_of[object_id], ("object_pose",))
+    return object_id, np.asarray(records["object_pose"][0], np.float32)
+
+
+def _map_grid(mesh: Mesh, pose: np.ndarray, grid: int):
+    """A `grid` × `grid` lattice of square cells over the posed object's xy footprint, centred on
+    it: the cells' offsets from the centre (grid,), the contact points (the highest surface point
+    under each cell on the object, (m, 3)), the cells that have one (grid, grid), and the
+    object's bounds (low, high)."""
+    a, t = pose[:3, :3].astype(np.float64), pose[:3, 3].astype(np.float64)
+    corners = np.asarray(mesh.triangles)[np.asarray(mesh.valid)].reshape(-1, 3) @ a.T + t
+    low, high = corners.min(axis=0), corners.max(axis=0)
+    middle = (low + high) / 2
+    side = float(max(high[0] - low[0], high[1] - low[1]))
+    offsets = (np.arange(grid) + 0.5) / grid * side - side / 2
+    gx, gy = np.meshgrid(middle[0] + offsets, middle[1] + offsets, indexing="xy")
+    xy = np.stack([gx.ravel(), gy.ravel()], axis=1).astype(np.float32)
+    n = len(xy)
+    top, hit = _top_surface(mesh, pose, _padded(xy, _MAP_CHUNK).reshape(-1, _MAP_CHUNK, 2))
+    top, hit = np.asarray(top).reshape(-1)[:n], np.asarray(hit).reshape(-1)[:n]
+    foreground = hit & (top > 0)
+    centers = np.concatenate([xy, top[:, None]], axis=1)[foreground].astype(np.float32)
+    return offsets, centers, foreground.reshape(grid, grid), (low, high)
+
+
+def _map_view(config, meshes, object_id, pose, eye, target, centers, noise_sigma, seed):
+    """The map's patches: one top-down noisy image of the object on the dataset's table, through
+    the public observation path synthesis units go through (`observe_grasps`)."""
+    synth = Synthesizer(config, dict(meshes))
+    camera = synth.camera.replace(noise=float(noise_sigma))
+    triangles, valid = scene_triangles(
+        [synth.meshes[object_id], synth.table], np.stack([pose, np.eye(4, dtype=np.float32)])
+    )
+    padded = _padded(centers, _MAP_CHUNK)  # few shapes: one compile for maps of similar size
+    approach = np.array([0.0, 0.0, -1.0], np.float32)
+    frames = np.broadcast_to(np.asarray(frame_from_approach(approach)), (len(padded), 3, 3))
+    key = jax.random.wrap_key_data(np.random.SeedSequence(seed).generate_state(2, np.uint32))
+    return observe_grasps(
+        triangles, valid, look_at(eye, target), key, padded, frames, camera, synth.render,
+        config.gripper, synth.size,
+    )  # fmt: skip
+
+
 def quality_map(
     predictors: Mapping[str, Predictor],
     dataset: Dataset,
@@ -454,73 +511,31 @@ def quality_map(
     """
     start = time.perf_counter()
     config, meshes, _ = _plan(dataset)
-    names = list(meshes)
-    test_units = sorted(dataset.units, key=lambda u: u.unit)
-    first_of: dict[int, int] = {}
-    for unit in test_units:
-        obj = int(dataset.load_unit(unit.unit, ("object_id",))["object_id"][0])
-        first_of.setdefault(obj, unit.unit)
-    if object_name is None:
-        object_id = min(first_of, key=first_of.get)
-    else:
-        if object_name not in names:
-            raise ValueError(f"map object {object_name!r} is not in the dataset ({names})")
-        object_id = names.index(object_name)
-        if object_id not in first_of:
-            raise ValueError(f"map object {object_name!r} has no {dataset.split!r} units")
-    name = names[object_id]
-    records = dataset.load_unit(first_of[object_id], ("object_pose",))
-    pose = np.asarray(records["object_pose"][0], np.float32)
-    mesh = meshes[name]
-
-    # Grid over the footprint (square cells, centred on the object).
-    a, t = pose[:3, :3].astype(np.float64), pose[:3, 3].astype(np.float64)
-    corners = np.asarray(mesh.triangles)[np.asarray(mesh.valid)].reshape(-1, 3) @ a.T + t
-    low, high = corners.min(axis=0), corners.max(axis=0)
-    middle = (low + high) / 2
-    side = float(max(high[0] - low[0], high[1] - low[1]))
-    offsets = (np.arange(grid) + 0.5) / grid * side - side / 2
-    gx, gy = np.meshgrid(middle[0] + offsets, middle[1] + offsets, indexing="xy")
-    xy = np.stack([gx.ravel(), gy.ravel()], axis=1).astype(np.float32)
-    n = len(xy)
-    top, hit = _top_surface(mesh, pose, _padded(xy, _MAP_CHUNK).reshape(-1, _MAP_CHUNK, 2))
-    top, hit = np.asarray(top).reshape(-1)[:n], np.asarray(hit).reshape(-1)[:n]
-    foreground = hit & (top > 0)
-    centers = np.concatenate([xy, top[:, None]], axis=1)[foreground].astype(np.float32)
-    m = len(centers)
+    object_id, pose = _map_object(dataset, list(meshes), object_name)
+    name = list(meshes)[object_id]
+    offsets, centers, foreground, (low, high) = _map_grid(meshes[name], pose, grid)
+    n, m = foreground.size, len(centers)
     if m == 0:
         raise ValueError(f"map object {name!r}: no grid ray hits the object")
     approach = np.array([0.0, 0.0, -1.0], np.float32)
+    middle = (low + high) / 2
 
     # Simulator: the dataset's own label program (`synthesis.label_on_host`, one unit per call),
     # so the map's q is computed exactly as the labels were, and a process that synthesised
     # the dataset already holds its compiled executable.
     q_sim, quality_overflow = _simulate(config, meshes, object_id, pose, centers, approach)
 
-    # One top-down image of the scene (the dataset's camera, table, window and render budget)
-    # through the public observation path that synthesis units go through too.
-    synth = Synthesizer(config, dict(meshes))
-    camera = synth.camera.replace(noise=float(noise_sigma))
-    distance = float(np.mean(config.camera.distance))
+    # One top-down image of the scene (the dataset's camera, table, window and render budget).
     target = np.array([middle[0], middle[1], (low[2] + high[2]) / 2], np.float32)
-    eye = target + np.array([0.0, 0.0, distance], np.float32)
-    triangles, valid = scene_triangles(
-        [synth.meshes[object_id], synth.table], np.stack([pose, np.eye(4, dtype=np.float32)])
-    )
-    padded = _padded(centers, _MAP_CHUNK)  # few shapes: one compile for maps of similar size
-    frames = np.broadcast_to(np.asarray(frame_from_approach(approach)), (len(padded), 3, 3))
-    key = jax.random.wrap_key_data(np.random.SeedSequence(seed).generate_state(2, np.uint32))
-    seen = observe_grasps(
-        triangles, valid, look_at(eye, target), key, padded, frames, camera, synth.render,
-        config.gripper, synth.size,
-    )  # fmt: skip
+    eye = target + np.array([0.0, 0.0, float(np.mean(config.camera.distance))], np.float32)
+    seen = _map_view(config, meshes, object_id, pose, eye, target, centers, noise_sigma, seed)
     patches = np.asarray(seen.patches)[:m]
     visible = np.asarray(seen.visible)[:m]
     overflow = bool(seen.overflow)
 
     def as_map(values: np.ndarray) -> np.ndarray:
         full = np.full(n, np.nan, np.float32)
-        full[foreground] = values
+        full[foreground.reshape(-1)] = values
         return full.reshape(grid, grid)
 
     q_map = as_map(q_sim)
@@ -542,7 +557,7 @@ def quality_map(
         "pose": pose,
         "x": offsets.astype(np.float32),
         "y": offsets.astype(np.float32),
-        "foreground": foreground.reshape(grid, grid),
+        "foreground": foreground,
         "q": q_map,
         "q_hat": q_hat,
         "patches": patches,
@@ -705,6 +720,190 @@ def _plot_quality_map(result: dict[str, Any], path: Path) -> None:
 # The report.
 
 
+def _network(run_dir, which: str, predictor: Predictor) -> dict[str, Any]:
+    """What the report says of one trained network."""
+    return {
+        "run_dir": str(run_dir),
+        "which": which,
+        "kind": _kind(predictor),
+        "step": predictor.step,
+        "model": predictor.model_config.to_dict(),
+        "params": count_params(predictor.model),
+        "val": {k: v for k, v in predictor.meta.items() if k.startswith("val_")},
+    }
+
+
+def _prediction(predictors, dataset, grasps, own_sigma, noise_levels, relabel, say):
+    """Fig. 8's numbers: each network's error on the stored test patches and on the patches
+    re-synthesised at each noise level. Returns (prediction, resynthesis, arrays) for the
+    report and predictions.npz."""
+    n = len(grasps["q"])
+    arrays: dict[str, np.ndarray] = {
+        "q": grasps["q"],
+        "unit": grasps["unit"],
+        "index": grasps["index"],
+    }
+    prediction: dict[str, Any] = {name: {"dataset_noise": None, "noise": {}} for name in predictors}
+    for name, predictor in predictors.items():
+        q_hat = _predict(predictor, grasps["patch"])
+        arrays[f"q_hat/{name}/dataset"] = q_hat
+        prediction[name]["dataset_noise"] = {
+            "noise_sigma": own_sigma,
+            **regression_metrics(grasps["q"], q_hat),
+        }
+    resynthesis: dict[str, Any] = {}
+    for sigma in noise_levels:
+        say(f"re-synthesising {n} test patches at σ = {sigma * 1e3:g} mm")
+        redone = resynthesize(dataset, grasps, sigma, relabel=relabel)
+        resynthesis[_key(sigma)] = {"noise_sigma": float(sigma), **redone["check"]}
+        if not redone["check"]["grasps_match"]:
+            warnings.warn(
+                f"re-synthesis at σ = {sigma:g} m did not reproduce the stored grasps "
+                f"(max difference {redone['check']['max_grasp_diff']:.3g}); metrics at this "
+                "noise level are not for the same grasps",
+                stacklevel=3,
+            )
+        for name, predictor in predictors.items():
+            q_hat = _predict(predictor, redone["patch"])
+            arrays[f"q_hat/{name}/{_key(sigma)}"] = q_hat
+            prediction[name]["noise"][_key(sigma)] = {
+                "noise_sigma": float(sigma),
+                **regression_metrics(redone["q"], q_hat),
+                "paper_r2": PAPER["r2"].get(_key(sigma)),
+            }
+    return prediction, resynthesis, arrays
+
+
+def _panels(name, q, arrays, prediction, own_sigma, noise_levels, own_panel: bool) -> list:
+    """Fig. 8's panels of one network: (title, q, q̂, metrics) per noise level."""
+    panels = [
+        (
+            f"dataset σ = {own_sigma * 1e3:g} mm",
+            q,
+            arrays[f"q_hat/{name}/dataset"],
+            prediction[name]["dataset_noise"],
+        )
+    ][: int(own_panel)]
+    return panels + [
+        (
+            f"σ = {sigma * 1e3:g} mm",
+            q,
+            arrays[f"q_hat/{name}/{_key(sigma)}"],
+            prediction[name]["noise"][_key(sigma)],
+        )
+        for sigma in noise_levels
+    ]
+
+
+def _attention(predictors, grasps, objects, arrays, gripper, out: Path) -> dict[str, Any]:
+    """Fig. 9: the class activation maps of the best, the median and the worst test grasp, their
+    share inside Reg.V; writes fig9_attention.png and attention.npz."""
+    n = len(grasps["q"])
+    order = np.argsort(grasps["q"], kind="stable")
+    chosen = [order[-1], order[len(order) // 2], order[0]][: min(3, n)]
+    picked = grasps["patch"][chosen]
+    cams = {name: attention_maps(p.model, picked) for name, p in predictors.items()}
+    shares = {name: _reg_v_share(cam, gripper) for name, cam in cams.items()}
+    picks = []
+    for j, i in enumerate(chosen):
+        picks.append(
+            {
+                "pick": _ATTENTION_PICKS[j],
+                "unit": int(grasps["unit"][i]),
+                "index": int(grasps["index"][i]),
+                "object": objects[int(grasps["object_id"][i])] if objects else None,
+                "q": float(grasps["q"][i]),
+                "q_hat": {name: float(arrays[f"q_hat/{name}/dataset"][i]) for name in predictors},
+                "reg_v_share": {name: float(shares[name][j]) for name in predictors},
+            }
+        )
+    _plot_attention(picks, picked, cams, gripper, out / "fig9_attention.png")
+    np.savez(
+        out / "attention.npz", patch=picked, **{f"cam/{name}": cam for name, cam in cams.items()}
+    )
+    area_share = (gripper.vacuum_radius / gripper.pad_radius) ** 2 * math.pi / 4
+    return {
+        "grasps": picks,
+        "mean_reg_v_share": {name: float(np.nanmean(shares[name])) for name in predictors},
+        "uniform_reg_v_share": area_share,  # what a flat CAM would give
+    }
+
+
+def _quality_map_report(predictors, dataset, map_object, map_grid, map_noise, seed, out: Path):
+    """Fig. 10: `quality_map`, drawn (fig10_quality_map.png) and saved (quality_map.npz)."""
+    qmap = quality_map(
+        predictors,
+        dataset,
+        map_object,
+        grid=map_grid,
+        noise_sigma=map_noise,
+        seed=seed,
+    )
+    _plot_quality_map(qmap, out / "fig10_quality_map.png")
+    np.savez(
+        out / "quality_map.npz",
+        x=qmap["x"],
+        y=qmap["y"],
+        foreground=qmap["foreground"],
+        q=qmap["q"],
+        pose=qmap["pose"],
+        **{f"q_hat/{name}": m for name, m in qmap["q_hat"].items()},
+    )
+    return {
+        "object": qmap["object"],
+        "grid": map_grid,
+        "n_foreground": int(qmap["foreground"].sum()),
+        "cell_size": float(qmap["x"][1] - qmap["x"][0]) if map_grid > 1 else None,
+        "pose": qmap["pose"],
+        "camera": qmap["camera"],
+        "render_overflow": qmap["render_overflow"],
+        "visible": qmap["visible"],
+        "quality_overflow": qmap["quality_overflow"],
+        "q_mean": float(np.nanmean(qmap["q"])),
+        "metrics": {
+            name: {**m, "paper_mae": PAPER["map_mae"].get(m["kind"])}
+            for name, m in qmap["metrics"].items()
+        },
+        "seconds": qmap["seconds"],
+    }
+
+
+def _summary(n, test_objects, own_sigma, quality, device, networks, prediction, latency):
+    """The report's summary: each network's figures beside the paper's."""
+    return {
+        "n_grasps": n,
+        "test_objects": test_objects,
+        "dataset_noise": own_sigma,
+        "map_object": quality["object"],
+        "device": device,
+        "networks": {
+            name: {
+                "kind": networks[name]["kind"],
+                "params": networks[name]["params"],
+                "mae": prediction[name]["dataset_noise"]["mae"],
+                "r2": prediction[name]["dataset_noise"]["r2"],
+                "r2_noise": {k: v["r2"] for k, v in prediction[name]["noise"].items()},
+                "mae_noise": {k: v["mae"] for k, v in prediction[name]["noise"].items()},
+                "map_mae": quality["metrics"][name]["mae"],
+                "ms_per_grasp": {
+                    b: v["ms_per_grasp"] for b, v in latency[name].items() if b != "device"
+                },
+                "patches_per_s": {
+                    b: v["patches_per_s"] for b, v in latency[name].items() if b != "device"
+                },
+            }
+            for name in networks
+        },
+        "paper": {
+            "mae": PAPER["mae"],
+            "r2_noise": PAPER["r2"],
+            "map_mae": PAPER["map_mae"],
+            "ms_per_grasp": PAPER["ms_per_grasp"],
+            "device": PAPER["latency_device"],
+        },
+    }
+
+
 def evaluate_runs(
     runs: Mapping[str, str | Path],
     dataset_dir: str | Path,
@@ -757,18 +956,7 @@ def evaluate_runs(
         raise ValueError(f"evaluate_runs: network names {list(runs)} clash as file names")
 
     predictors = {name: load_model(path, which=which) for name, path in runs.items()}
-    networks = {
-        name: {
-            "run_dir": str(runs[name]),
-            "which": which,
-            "kind": _kind(p),
-            "step": p.step,
-            "model": p.model_config.to_dict(),
-            "params": count_params(p.model),
-            "val": {k: v for k, v in p.meta.items() if k.startswith("val_")},
-        }
-        for name, p in predictors.items()
-    }
+    networks = {name: _network(runs[name], which, p) for name, p in predictors.items()}
     dataset = open_dataset(dataset_dir, split="test")
     config = _plan(dataset)[0]
     own_sigma = float(config.camera.noise_sigma)
@@ -781,133 +969,26 @@ def evaluate_runs(
 
     # 1. Prediction error at the dataset's noise and at each noise level (Fig. 8).
     t = time.perf_counter()
-    arrays: dict[str, np.ndarray] = {
-        "q": grasps["q"],
-        "unit": grasps["unit"],
-        "index": grasps["index"],
-    }
-    prediction: dict[str, Any] = {name: {"dataset_noise": None, "noise": {}} for name in runs}
-    for name, predictor in predictors.items():
-        q_hat = _predict(predictor, grasps["patch"])
-        arrays[f"q_hat/{name}/dataset"] = q_hat
-        prediction[name]["dataset_noise"] = {
-            "noise_sigma": own_sigma,
-            **regression_metrics(grasps["q"], q_hat),
-        }
-    resynthesis: dict[str, Any] = {}
-    for sigma in noise_levels:
-        say(f"re-synthesising {n} test patches at σ = {sigma * 1e3:g} mm")
-        redone = resynthesize(dataset, grasps, sigma, relabel=relabel)
-        resynthesis[_key(sigma)] = {"noise_sigma": float(sigma), **redone["check"]}
-        if not redone["check"]["grasps_match"]:
-            warnings.warn(
-                f"re-synthesis at σ = {sigma:g} m did not reproduce the stored grasps "
-                f"(max difference {redone['check']['max_grasp_diff']:.3g}); metrics at this "
-                "noise level are not for the same grasps",
-                stacklevel=2,
-            )
-        for name, predictor in predictors.items():
-            q_hat = _predict(predictor, redone["patch"])
-            arrays[f"q_hat/{name}/{_key(sigma)}"] = q_hat
-            prediction[name]["noise"][_key(sigma)] = {
-                "noise_sigma": float(sigma),
-                **regression_metrics(redone["q"], q_hat),
-                "paper_r2": PAPER["r2"].get(_key(sigma)),
-            }
+    prediction, resynthesis, arrays = _prediction(
+        predictors, dataset, grasps, own_sigma, noise_levels, relabel, say
+    )
     # The stored patches get a panel of their own unless a noise level reproduced them.
     own_panel = not any(v["patches_equal_stored"] for v in resynthesis.values())
     for name, predictor in predictors.items():
-        panels = [
-            (
-                f"dataset σ = {own_sigma * 1e3:g} mm",
-                grasps["q"],
-                arrays[f"q_hat/{name}/dataset"],
-                prediction[name]["dataset_noise"],
-            )
-        ][: int(own_panel)]
-        panels += [
-            (
-                f"σ = {sigma * 1e3:g} mm",
-                grasps["q"],
-                arrays[f"q_hat/{name}/{_key(sigma)}"],
-                prediction[name]["noise"][_key(sigma)],
-            )
-            for sigma in noise_levels
-        ]
+        panels = _panels(name, grasps["q"], arrays, prediction, own_sigma, noise_levels, own_panel)
         _plot_predictions(name, _kind(predictor), panels, out / f"fig8_{file_names[name]}.png")
     np.savez(out / "predictions.npz", **arrays)
     seconds["prediction"] = time.perf_counter() - t
 
     # 2. Attention (Fig. 9).
     t = time.perf_counter()
-    order = np.argsort(grasps["q"], kind="stable")
-    chosen = [order[-1], order[len(order) // 2], order[0]][: min(3, n)]
-    picked = grasps["patch"][chosen]
-    cams = {name: attention_maps(p.model, picked) for name, p in predictors.items()}
-    shares = {name: _reg_v_share(cam, config.gripper) for name, cam in cams.items()}
-    picks = []
-    for j, i in enumerate(chosen):
-        picks.append(
-            {
-                "pick": _ATTENTION_PICKS[j],
-                "unit": int(grasps["unit"][i]),
-                "index": int(grasps["index"][i]),
-                "object": objects[int(grasps["object_id"][i])] if objects else None,
-                "q": float(grasps["q"][i]),
-                "q_hat": {name: float(arrays[f"q_hat/{name}/dataset"][i]) for name in runs},
-                "reg_v_share": {name: float(shares[name][j]) for name in runs},
-            }
-        )
-    _plot_attention(picks, picked, cams, config.gripper, out / "fig9_attention.png")
-    np.savez(
-        out / "attention.npz", patch=picked, **{f"cam/{name}": cam for name, cam in cams.items()}
-    )
-    area_share = (config.gripper.vacuum_radius / config.gripper.pad_radius) ** 2 * math.pi / 4
-    attention = {
-        "grasps": picks,
-        "mean_reg_v_share": {name: float(np.nanmean(shares[name])) for name in runs},
-        "uniform_reg_v_share": area_share,  # what a flat CAM would give
-    }
+    attention = _attention(predictors, grasps, objects, arrays, config.gripper, out)
     seconds["attention"] = time.perf_counter() - t
 
     # 3. Quality map (Fig. 10).
     t = time.perf_counter()
     say(f"quality map: {map_grid}×{map_grid} top-down grasps")
-    qmap = quality_map(
-        predictors,
-        dataset,
-        map_object,
-        grid=map_grid,
-        noise_sigma=map_noise,
-        seed=seed,
-    )
-    _plot_quality_map(qmap, out / "fig10_quality_map.png")
-    np.savez(
-        out / "quality_map.npz",
-        x=qmap["x"],
-        y=qmap["y"],
-        foreground=qmap["foreground"],
-        q=qmap["q"],
-        pose=qmap["pose"],
-        **{f"q_hat/{name}": m for name, m in qmap["q_hat"].items()},
-    )
-    quality = {
-        "object": qmap["object"],
-        "grid": map_grid,
-        "n_foreground": int(qmap["foreground"].sum()),
-        "cell_size": float(qmap["x"][1] - qmap["x"][0]) if map_grid > 1 else None,
-        "pose": qmap["pose"],
-        "camera": qmap["camera"],
-        "render_overflow": qmap["render_overflow"],
-        "visible": qmap["visible"],
-        "quality_overflow": qmap["quality_overflow"],
-        "q_mean": float(np.nanmean(qmap["q"])),
-        "metrics": {
-            name: {**m, "paper_mae": PAPER["map_mae"].get(m["kind"])}
-            for name, m in qmap["metrics"].items()
-        },
-        "seconds": qmap["seconds"],
-    }
+    quality = _quality_map_report(predictors, dataset, map_object, map_grid, map_noise, seed, out)
     seconds["quality_map"] = time.perf_counter() - t
 
     # 4. Latency.
@@ -920,39 +1001,8 @@ def evaluate_runs(
     seconds["latency"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - clock
 
-    summary = {
-        "n_grasps": n,
-        "test_objects": test_objects,
-        "dataset_noise": own_sigma,
-        "map_object": quality["object"],
-        "device": device,
-        "networks": {
-            name: {
-                "kind": networks[name]["kind"],
-                "params": networks[name]["params"],
-                "mae": prediction[name]["dataset_noise"]["mae"],
-                "r2": prediction[name]["dataset_noise"]["r2"],
-                "r2_noise": {k: v["r2"] for k, v in prediction[name]["noise"].items()},
-                "mae_noise": {k: v["mae"] for k, v in prediction[name]["noise"].items()},
-                "map_mae": quality["metrics"][name]["mae"],
-                "ms_per_grasp": {
-                    b: v["ms_per_grasp"] for b, v in latency[name].items() if b != "device"
-                },
-                "patches_per_s": {
-                    b: v["patches_per_s"] for b, v in latency[name].items() if b != "device"
-                },
-            }
-            for name in runs
-        },
-        "paper": {
-            "mae": PAPER["mae"],
-            "r2_noise": PAPER["r2"],
-            "map_mae": PAPER["map_mae"],
-            "ms_per_grasp": PAPER["ms_per_grasp"],
-            "device": PAPER["latency_device"],
-        },
-        "resynthesis_ok": all(v["grasps_match"] for v in resynthesis.values()),
-    }
+    summary = _summary(n, test_objects, own_sigma, quality, device, networks, prediction, latency)
+    summary["resynthesis_ok"] = all(v["grasps_match"] for v in resynthesis.values())
     files = sorted(p.name for p in out.iterdir() if p.suffix in (".png", ".npz")) + ["report.json"]
     report = json_safe(
         {
@@ -979,9 +1029,6 @@ def evaluate_runs(
             "summary": summary,
         }
     )
-    text = json.dumps(report, indent=2, sort_keys=True, allow_nan=False) + "\n"
-    tmp = out / "report.json.tmp"
-    tmp.write_text(text)
-    tmp.replace(out / "report.json")
+    write_json(out / "report.json", report, sort_keys=True)
     say(f"report written to {out / 'report.json'} ({seconds['total']:.1f} s)")
     return report
