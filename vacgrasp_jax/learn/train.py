@@ -564,27 +564,17 @@ _RESUMABLE_CHANGES = (
 )
 
 
-def _run(
-    model_cfg: ModelConfig,
-    cfg: TrainConfig,
-    train_batches,
-    val_batches_fn,
-    out_dir: Path,
-    resume: bool,
-    say: Callable[[str], None],
-    checkpoints: RunCheckpoints,
-    placement: _Placement,
-    train_step: Callable,
-    eval_step: Callable,
-) -> TrainResult:
-
+def _start_state(model_cfg, cfg, out_dir: Path, resume: bool, say, checkpoints, placement):
+    """The state a run starts from: its latest checkpoint when resuming (the configs must match,
+    but for what `_RESUMABLE_CHANGES` allows), else a fresh one (or `cfg.init`'s weights).
+    Returns (state, start step, best validation MSE so far, its step)."""
     start_step = checkpoints.latest_step("latest")
     if start_step is not None and not resume:
         raise CheckpointError(
             f"{out_dir}: holds checkpoints up to step {start_step}; pass resume=True or a new out_dir"
         )
-    best_val, best_step = None, None
     if start_step is not None:
+        best_val, best_step = None, None
         saved_model, saved_train = read_configs(out_dir / "checkpoints")
         if saved_model != model_cfg:
             raise CheckpointError(
@@ -614,26 +604,49 @@ def _run(
         if best is not None:
             best_val, best_step = checkpoints.read_meta("best", best).get("val_mse"), best
         say(f"resuming {model_cfg.name} from step {start_step}")
-    else:
-        start_step = 0
-        _, state = init_train_state(model_cfg, cfg)
-        if cfg.init:
-            state = _from_model(state, cfg.init, model_cfg)
-            say(f"{model_cfg.name}: starting from {cfg.init}")
-        state = placement.state(state)
+        return state, start_step, best_val, best_step
+    _, state = init_train_state(model_cfg, cfg)
+    if cfg.init:
+        state = _from_model(state, cfg.init, model_cfg)
+        say(f"{model_cfg.name}: starting from {cfg.init}")
+    return placement.state(state), 0, None, None
+
+
+def _batch_stream(train_batches, start_step: int):
+    """The training batches from `start_step` on: `train_batches(start_step)` where it is a
+    callable, else the iterable with its first `start_step` batches skipped."""
+    if callable(train_batches):
+        return iter(train_batches(start_step))
+    if start_step:
+        warnings.warn(
+            f"resuming at step {start_step} from a plain iterable: skipping its first "
+            f"{start_step} batches (pass make_batches(start_step) to avoid this)",
+            stacklevel=3,
+        )
+    return itertools.islice(iter(train_batches), start_step, None)
+
+
+def _run(
+    model_cfg: ModelConfig,
+    cfg: TrainConfig,
+    train_batches,
+    val_batches_fn,
+    out_dir: Path,
+    resume: bool,
+    say: Callable[[str], None],
+    checkpoints: RunCheckpoints,
+    placement: _Placement,
+    train_step: Callable,
+    eval_step: Callable,
+) -> TrainResult:
+
+    state, start_step, best_val, best_step = _start_state(
+        model_cfg, cfg, out_dir, resume, say, checkpoints, placement
+    )
     checkpoints.write_configs(model_cfg, cfg.to_dict())
     config_meta = {"model_config": model_cfg.to_dict(), "train_config": cfg.to_dict()}
 
-    if callable(train_batches):
-        batches = iter(train_batches(start_step))
-    else:
-        if start_step:
-            warnings.warn(
-                f"resuming at step {start_step} from a plain iterable: skipping its first "
-                f"{start_step} batches (pass make_batches(start_step) to avoid this)",
-                stacklevel=2,
-            )
-        batches = itertools.islice(iter(train_batches), start_step, None)
+    batches = _batch_stream(train_batches, start_step)
 
     log = _MetricsLog(out_dir / "metrics.jsonl", start_step, cfg.tensorboard)
     last_val = None
