@@ -98,6 +98,50 @@ def _title_lines(details: GraspDetails) -> str:
     return line
 
 
+def _grasp_axes(ax, gripper: Gripper, view_radius: float, pad_tris, object_tris) -> None:
+    """`plot_grasp`'s scale and orientation: the rest footprint (r_G, r_v) at z = 0, the approach
+    axis, limits that hold the pad in contact (`pad_tris`) and the object, +z down, the legend."""
+    to_mm = 1e3
+    # Rest footprint (r_G, r_v) at z = 0 and the approach axis, for scale and orientation.
+    angle = np.linspace(0.0, 2.0 * math.pi, 97)
+    for radius, style in ((gripper.pad_radius, "--"), (gripper.vacuum_radius, ":")):
+        ax.plot(
+            radius * to_mm * np.cos(angle),
+            radius * to_mm * np.sin(angle),
+            0.0 * angle,
+            "k" + style,
+            linewidth=0.8,
+        )
+    band = gripper.band_height * to_mm
+    ax.plot([0.0, 0.0], [0.0, 0.0], [-0.5 * band, 0.0], color="tab:blue", linewidth=1.5)
+
+    extent = view_radius * to_mm
+    z_values = [-0.5 * band, 0.0]
+    if len(pad_tris):
+        z_values.extend(pad_tris[..., 2].ravel() * to_mm)
+    if len(object_tris):
+        z_values.extend(np.clip(object_tris[..., 2].ravel() * to_mm, -band, band))
+    z_low, z_high = float(np.min(z_values)), float(np.max(z_values))
+    z_high = max(z_high, z_low + 1.0)
+    ax.set_xlim(-extent, extent)
+    ax.set_ylim(-extent, extent)
+    ax.set_zlim(z_high, z_low)  # inverted: +z (the approach, into the object) points down
+    ax.set_box_aspect((1.0, 1.0, max((z_high - z_low) / (2.0 * extent), 0.15)))
+    ax.set_xlabel("x [mm]")
+    ax.set_ylabel("y [mm]")
+    ax.set_zlabel("z, approach [mm]")
+    ax.view_init(elev=30.0, azim=-60.0)
+    ax.legend(
+        handles=[
+            Patch(facecolor=REG_V_COLOR, label="contact, Reg.V"),
+            Patch(facecolor=OUTER_COLOR, label="contact, outside Reg.V"),
+            Patch(facecolor=OBJECT_COLOR, alpha=0.5, label="object surface"),
+        ],
+        loc="upper left",
+        fontsize=8,
+    )
+
+
 def plot_grasp(
     mesh: Mesh,
     center: np.ndarray,
@@ -178,44 +222,7 @@ def plot_grasp(
                 )
             )
 
-    # Rest footprint (r_G, r_v) at z = 0 and the approach axis, for scale and orientation.
-    angle = np.linspace(0.0, 2.0 * math.pi, 97)
-    for radius, style in ((gripper.pad_radius, "--"), (gripper.vacuum_radius, ":")):
-        ax.plot(
-            radius * to_mm * np.cos(angle),
-            radius * to_mm * np.sin(angle),
-            0.0 * angle,
-            "k" + style,
-            linewidth=0.8,
-        )
-    band = gripper.band_height * to_mm
-    ax.plot([0.0, 0.0], [0.0, 0.0], [-0.5 * band, 0.0], color="tab:blue", linewidth=1.5)
-
-    extent = view_radius * to_mm
-    z_values = [-0.5 * band, 0.0]
-    if contact.any():
-        z_values.extend(pad_tris[contact][..., 2].ravel() * to_mm)
-    if len(object_tris):
-        z_values.extend(np.clip(object_tris[..., 2].ravel() * to_mm, -band, band))
-    z_low, z_high = float(np.min(z_values)), float(np.max(z_values))
-    z_high = max(z_high, z_low + 1.0)
-    ax.set_xlim(-extent, extent)
-    ax.set_ylim(-extent, extent)
-    ax.set_zlim(z_high, z_low)  # inverted: +z (the approach, into the object) points down
-    ax.set_box_aspect((1.0, 1.0, max((z_high - z_low) / (2.0 * extent), 0.15)))
-    ax.set_xlabel("x [mm]")
-    ax.set_ylabel("y [mm]")
-    ax.set_zlabel("z, approach [mm]")
-    ax.view_init(elev=30.0, azim=-60.0)
-    ax.legend(
-        handles=[
-            Patch(facecolor=REG_V_COLOR, label="contact, Reg.V"),
-            Patch(facecolor=OUTER_COLOR, label="contact, outside Reg.V"),
-            Patch(facecolor=OBJECT_COLOR, alpha=0.5, label="object surface"),
-        ],
-        loc="upper left",
-        fontsize=8,
-    )
+    _grasp_axes(ax, gripper, view_radius, pad_tris[contact], object_tris)
     heading = _title_lines(details)
     fig.suptitle(heading if title is None else f"{title}\n{heading}", fontsize=9)
     if path is not None:
