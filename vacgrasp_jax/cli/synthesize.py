@@ -81,6 +81,7 @@ def _cmd_synthesize(args: argparse.Namespace) -> int:
 
 def _cmd_synthesize_clutter(args: argparse.Namespace) -> int:
     from vacgrasp_jax.grasping.clutter_data import load_clutter_config, synthesize_clutter
+    from vacgrasp_jax.types import Q_MIN  # the writer's default cut
 
     config = _config(load_clutter_config, args)
     out = _output_folder(args.out)
@@ -93,7 +94,7 @@ def _cmd_synthesize_clutter(args: argparse.Namespace) -> int:
     else:
         print(
             f"{out}: {totals['grasps']} grasps in {totals['units']} views ({totals['kept']} with "
-            f"q > 0.3), {totals['bytes'] / 1e6:.1f} MB; {totals['computed_views']} views "
+            f"q > {Q_MIN}), {totals['bytes'] / 1e6:.1f} MB; {totals['computed_views']} views "
             f"computed in {totals['seconds']:.1f} s"
         )
     return 0
