@@ -1,11 +1,11 @@
 """The judge of the clutter benchmark: does a vacuum grasp on the *true* scene lift its target?
 
-A grasp is a contact point `point` (3,) and a unit `approach` (3,) pointing into the object, both in
+A grasp is a contact point `center` (3,) and a unit `approach` (3,) pointing into the object, both in
 the world frame (z up, table top at z = 0). The judge runs five stages and stops at the first that
 fails (`Outcome.reason`):
 
 1. Target ("missed"). The gripper starts at its pre-grasp pose, the pad `pre_grasp` (5 cm) before
-   the point along the approach, and moves straight in. The approach line through `point` is cast
+   the point along the approach, and moves straight in. The approach line through `center` is cast
    from `JudgeConfig.approach_from` behind it (the back of the gripper's body at the pre-grasp
    pose), against every posed object mesh and the table plane z = 0. The first surface hit is
    the target and the hit is the contact `c` (the gripper slides along the approach until the pad
@@ -673,17 +673,19 @@ class JudgeWorld:
 # Helpers.
 
 
-def _check_grasp(point, approach) -> tuple[np.ndarray, np.ndarray]:
-    point = np.asarray(point, np.float64).reshape(-1)
+def _check_grasp(center, approach) -> tuple[np.ndarray, np.ndarray]:
+    center = np.asarray(center, np.float64).reshape(-1)
     approach = np.asarray(approach, np.float64).reshape(-1)
-    if point.shape != (3,) or approach.shape != (3,):
-        raise ValueError(f"point and approach must be (3,), got {point.shape} and {approach.shape}")
-    if not (np.all(np.isfinite(point)) and np.all(np.isfinite(approach))):
-        raise ValueError("point and approach must be finite")
+    if center.shape != (3,) or approach.shape != (3,):
+        raise ValueError(
+            f"center and approach must be (3,), got {center.shape} and {approach.shape}"
+        )
+    if not (np.all(np.isfinite(center)) and np.all(np.isfinite(approach))):
+        raise ValueError("center and approach must be finite")
     norm = np.linalg.norm(approach)
     if norm < 1e-12:
         raise ValueError("approach must be a non-zero vector")
-    return point, approach / norm
+    return center, approach / norm
 
 
 def _pose_matrix(body: Body) -> np.ndarray:
