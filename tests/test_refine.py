@@ -152,15 +152,14 @@ def test_gradients_finite_everywhere(capsule):
 
 
 @pytest.mark.slow
-def test_one_grasp_refines_as_in_a_batch(capsule, refined):
-    """(3,) in, fields without the batch axis out, the same grasp as in the batch of eight."""
+def test_one_grasp_is_a_batch_of_one(capsule):
+    """(3,) in, the fields of a batch of one out, without the batch axis."""
     mesh, centers, approaches = capsule
-    one = refine_grasps(
-        mesh, centers[0], approaches[0], steps=4, cone_angle=CONE, learning_rate=0.1
-    )
-    assert one.centers.shape == (3,) and one.q.shape == () and one.history.shape == (5,)
-    np.testing.assert_allclose(np.asarray(one.centers), np.asarray(refined.centers[0]), atol=1e-5)
-    np.testing.assert_allclose(
-        np.asarray(one.history), np.asarray(refined.history[:, 0]), atol=1e-5
-    )
-    assert int(one.best_step) == int(refined.best_step[0])
+    kwargs = dict(steps=2, cone_angle=CONE, learning_rate=0.1)
+    one = refine_grasps(mesh, centers[0], approaches[0], **kwargs)
+    batch = refine_grasps(mesh, centers[:1], approaches[:1], **kwargs)
+    assert one.centers.shape == (3,) and one.q.shape == () and one.history.shape == (3,)
+    for name in ("centers", "approaches", "q", "q_start", "best_step"):
+        np.testing.assert_array_equal(np.asarray(getattr(one, name)), getattr(batch, name)[0])
+    np.testing.assert_array_equal(np.asarray(one.history), np.asarray(batch.history[:, 0]))
+    np.testing.assert_array_equal(np.asarray(one.admissible), np.asarray(batch.admissible[:, 0]))
