@@ -152,9 +152,14 @@ def test_gradients_finite_everywhere(capsule):
 
 
 @pytest.mark.slow
-def test_one_grasp_is_a_batch_of_one(capsule):
-    """(3,) in, the fields of a batch of one out, without the batch axis."""
+def test_one_grasp_is_a_batch_of_one_and_refines_as_in_a_batch(capsule, refined):
+    """(3,) in, the fields of a batch of one out, without the batch axis; and the same iterates
+    as the grasp had in the batch of eight (few grasps get room enough not to overflow)."""
     mesh, centers, approaches = capsule
+    alone = refine_grasps(mesh, centers[0], approaches[0], steps=4, cone_angle=CONE,
+                          learning_rate=0.1)  # fmt: skip
+    np.testing.assert_allclose(alone.history, refined.history[:, 0], atol=1e-5)
+    np.testing.assert_allclose(alone.centers, refined.centers[0], atol=1e-5)
     kwargs = dict(steps=2, cone_angle=CONE, learning_rate=0.1)
     one = refine_grasps(mesh, centers[0], approaches[0], **kwargs)
     batch = refine_grasps(mesh, centers[:1], approaches[:1], **kwargs)

@@ -261,7 +261,8 @@ def refine_grasps(
         (the result's fields then lose their B axis).
       approaches: (B, 3) or (3,) start approaches, into the object (any length > 0).
       steps: S gradient steps (≥ 0); every grasp gets S + 1 evaluations.
-      gripper, settings: as for `grasp_quality` (roll 0).
+      gripper, settings: as for `grasp_quality` (roll 0); fewer grasps than a chunk
+        (`settings.batch_size`) get the fallback's list sizes, as the steps have no fallback.
       cone_angle: half-angle [rad] of the cone about the inward surface normal that the approach
         must stay in, in (0, π/2).
       learning_rate: Adam's step size: the contact point moves about `learning_rate ·
@@ -282,6 +283,12 @@ def refine_grasps(
         raise ValueError(f"refine_grasps: cone_angle must be in (0, π/2) rad, got {cone_angle}")
     mesh = measured(mesh)
     settings = settings.for_mesh(mesh)
+    if len(centers) < settings.batch_size:
+        # The steps have no overflow fallback, and a batch's lists hold a share per grasp sized
+        # for a chunk's average: a few grasps (one alone: its own share) overflow where a chunk
+        # would lend them room, and an overflowing iterate is lost (inadmissible). They get the
+        # fallback's sizes.
+        settings = settings.fallback()
     # One optimiser object per learning rate: it is a static argument of the compiled step.
     optimizer = optimizer or _adam(float(learning_rate))
     x = {"center": centers / length_scale, "approach": normalize(approaches)}
