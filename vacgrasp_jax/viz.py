@@ -76,7 +76,11 @@ def crop_mesh(mesh: Mesh, center: np.ndarray, gripper: Gripper = Gripper()) -> M
         with warnings.catch_warnings():
             # A crop is open by construction; the watertightness warning is meant for whole objects.
             warnings.simplefilter("ignore", MeshWarning)
-            cropped = mesh_from_arrays(near.reshape(-1, 3), faces, units="m", name="<crop>")
+            # The default list sizes: one program for every crop of a face bucket (a budget
+            # measured per crop would compile one per picture).
+            cropped = mesh_from_arrays(
+                near.reshape(-1, 3), faces, units="m", name="<crop>", budget=False
+            )
     except MeshError:  # e.g. a crop smaller than the plausible-object size check allows
         return mesh
     return cropped if cropped.n_faces < mesh.n_faces else mesh
