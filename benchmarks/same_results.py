@@ -14,8 +14,9 @@ Each side runs in processes of its own with `PYTHONPATH` at its tree: the workin
   dataset    `python -m vacgrasp_jax synthesize --config experiments/quick.toml` (each side's
              own file): every file's SHA-256;
   benchmark  `python -m vacgrasp_jax benchmark --config experiments/benchmark_quick.toml`: the
-             attempts of every round (rounds/**.json, their timings left out) and the tables
-             (results.md).
+             attempts of every round (rounds/**.json and attempts.jsonl, their timings left
+             out) and the tables (table.md, table.csv); its stage medians summed are printed
+             beside (timings.csv), as a change that keeps results can still slow a stage.
 Prints one line per check and exits 1 where one differs.
 """
 
@@ -99,6 +100,13 @@ def _attempts(folder: Path) -> dict[str, object]:
     return {"rounds": rounds, "attempts": attempts, "tables": tables}
 
 
+def _stage_seconds(folder: Path) -> float:
+    """The benchmark's stage medians summed (timings.csv): not compared, printed, so that a change
+    that keeps the results but slows a stage (a compile per pose, say) shows."""
+    rows = (folder / "timings.csv").read_text().splitlines()[1:]
+    return sum(float(row.split(",")[2]) for row in rows)
+
+
 def _compare_benchmarks(old: dict, new: dict) -> str:
     rounds = sorted(k for k in old["rounds"].keys() | new["rounds"].keys()
                     if old["rounds"].get(k) != new["rounds"].get(k))  # fmt: skip
@@ -160,14 +168,15 @@ def main(argv=None) -> int:
         same &= not differ
 
         if not args.skip_benchmark:
-            attempts = {}
+            attempts, seconds = {}, {}
             for side, tree in trees.items():
                 out = tmp / f"{side}-benchmark"
                 config = tree / "experiments" / "benchmark_quick.toml"
                 cli = ["-m", "vacgrasp_jax", "benchmark", "--config", str(config)]
                 _run(tree, [*cli, "--out", str(out), "--quiet"], tmp)
-                attempts[side] = _attempts(out)
+                attempts[side], seconds[side] = _attempts(out), _stage_seconds(out)
             print(_compare_benchmarks(attempts["old"], attempts["new"]))
+            print(f"  stage medians summed: old {seconds['old']:.2f} s, new {seconds['new']:.2f} s")
             same &= attempts["old"] == attempts["new"]
     return 0 if same else 1
 

@@ -708,7 +708,12 @@ def _object_mesh(mesh: trimesh.Trimesh, scale: float, config: JudgeConfig) -> Me
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", MeshWarning)
-        packed = mesh_from_arrays(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+        # Without `measure_budget`, the default list sizes: one program per face bucket for
+        # every posed mesh (a budget measured per pose where quality is computed would cost a
+        # probe and a compile for each).
+        packed = mesh_from_arrays(
+            np.asarray(mesh.vertices), np.asarray(mesh.faces), budget=config.measure_budget
+        )
     if not config.measure_budget:
         return packed
     from vacgrasp_jax.sim.budget import with_budget
