@@ -110,17 +110,10 @@ def _object_names(text: str | None) -> list[str]:
     return list(dict.fromkeys(names))
 
 
-def _embedded_mesh(name: str):
-    """(trimesh, Mesh) of one embedded object, built alone (faster than the whole default set)."""
-    from vacgrasp_jax.world.objects import embedded_mesh
-
-    return embedded_mesh(name)
-
-
 def _resolve_mesh(spec: str, units: str):
     """`Mesh` and a description for MESH: an existing file path, else an embedded object name."""
     from vacgrasp_jax.world.meshes import load_mesh
-    from vacgrasp_jax.world.objects import OBJECT_NAMES
+    from vacgrasp_jax.world.objects import OBJECT_NAMES, embedded_mesh
 
     path = Path(spec)
     if path.exists():
@@ -136,7 +129,7 @@ def _resolve_mesh(spec: str, units: str):
             raise CliError(
                 f"--units does not apply to the embedded object {spec!r} (it is in metres)"
             )
-        return _embedded_mesh(spec)[1], f"{spec} (embedded object)"
+        return embedded_mesh(spec)[1], f"{spec} (embedded object)"
     looks_like_path = any(sep in spec for sep in ("/", os.sep)) or Path(spec).suffix != ""
     if looks_like_path:
         raise CliError(f"{spec}: file not found")
