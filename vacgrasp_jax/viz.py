@@ -33,6 +33,8 @@ __all__ = [
     "plot_plan",
     "plot_round",
     "plot_scene",
+    "plot_success_against",
+    "plot_success_by_level",
 ]
 
 REG_V_COLOR = "#2ca02c"  # green: contact triangles inside Reg.V
@@ -275,6 +277,79 @@ def plot_learning_curves(runs: dict[str, str | Path], path: str | Path, *, title
     ax_mse.set_yscale("log")
     if title:
         figure.suptitle(title)
+    path = Path(path)
+    figure.savefig(path, dpi=120)
+    return path
+
+
+def _rate_bars(rows):
+    """Success rates [%] and their Wilson intervals' distances below and above, of benchmark
+    rows (`benchmark.summarize`)."""
+    rate = np.array([np.nan if r["success_rate"] is None else r["success_rate"] for r in rows])
+    low = np.array([r["ci_low"] for r in rows])
+    high = np.array([r["ci_high"] for r in rows])
+    return rate, np.stack([np.nan_to_num(rate - low), np.nan_to_num(high - rate)])
+
+
+def plot_success_against(panels, path: str | Path, *, title: str = "") -> Path:
+    """Success rate against a swept quantity (the paper's Fig. 16 form), one panel each, one
+    line per series, with 95 % Wilson intervals; a PNG.
+
+    Args:
+      panels: [(x label, {series label: [(x, benchmark row), ...]})].
+      path: where the PNG goes.
+    """
+    figure = Figure(figsize=(5.2 * len(panels), 4), layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = np.atleast_1d(figure.subplots(1, len(panels)))
+    for ax, (xlabel, series) in zip(axes, panels):
+        for label, points in series.items():
+            x = np.array([p[0] for p in points], float)
+            rate, error = _rate_bars([p[1] for p in points])
+            ax.errorbar(x, rate, yerr=error, marker="o", capsize=3, label=label)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("grasp success rate [%]")
+        ax.set_ylim(0, 105)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    if title:
+        figure.suptitle(title)
+    path = Path(path)
+    figure.savefig(path, dpi=120)
+    return path
+
+
+def plot_success_by_level(series, path: str | Path, *, references=None, title: str = "") -> Path:
+    """Success rate per clutter level (the paper's Fig. 17 form): grouped bars, one per series,
+    with 95 % Wilson intervals, and reference values (the paper's) as markers; a PNG.
+
+    Args:
+      series: {label: [benchmark row per level]} (rows of `benchmark.summarize`, the same levels
+        in each).
+      references: {label: {level: success rate [%]}}.
+      path: where the PNG goes.
+    """
+    labels = list(series)
+    levels = [r["level"] for r in series[labels[0]]]
+    figure = Figure(figsize=(max(6.0, 1.1 * len(levels) + 2), 4), layout="constrained")
+    FigureCanvasAgg(figure)
+    ax = figure.subplots()
+    width = 0.8 / len(labels)
+    for i, label in enumerate(labels):
+        rate, error = _rate_bars(series[label])
+        x = np.arange(len(levels)) + (i - (len(labels) - 1) / 2) * width
+        ax.bar(x, rate, width, yerr=error, capsize=2, label=label)
+    for marker, (label, values) in zip("_x+", (references or {}).items()):
+        x = [levels.index(lv) for lv in values if lv in levels]
+        y = [values[lv] for lv in values if lv in levels]
+        ax.scatter(x, y, marker=marker, s=160, color="k", zorder=5, label=label)
+    ax.set_xticks(range(len(levels)), [f"L{lv}" for lv in levels])
+    ax.set_ylabel("grasp success rate [%]")
+    ax.set_ylim(0, 105)
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8, loc="lower left")
+    if title:
+        ax.set_title(title)
     path = Path(path)
     figure.savefig(path, dpi=120)
     return path

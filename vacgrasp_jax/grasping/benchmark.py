@@ -26,11 +26,13 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import itertools
 import json
 import math
 import os
 import statistics
 import warnings
+from collections import Counter
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Literal
@@ -75,6 +77,11 @@ PAPER_TABLE_II = {
     "gacnn-se2": (100.0, 100.0, 94.3, 96.2, 84.7, 71.4, 90.9, 74.6, 63.3),
     "gacnn-se3": (100.0, 100.0, 96.2, 96.2, 86.2, 73.5, 92.6, 76.9, 64.1),
 }
+
+
+# Paper Fig. 17 (text): multi-view's gain [points] over the static camera's GA-CNN SE(3), at the
+# levels where the paper states it.
+PAPER_MULTIVIEW_GAIN = {5: 4.7, 6: 9.8, 8: 3.7, 9: 4.4}
 
 
 class BenchmarkError(VacgraspError, ValueError):
@@ -192,14 +199,50 @@ class JudgeSection:
     pre_grasp: float = 0.05
 
 
+Mode = Literal["teleport", "open", "closed", "wrist", "multiview"]
+
+# A benchmark mode: the approach's loop, where its global choice is planned, and the wrist
+# camera's tilt at its home pose: straight down where it is the only camera (an SE(2) grasp
+# approaches along the camera's axis); beside the static camera above, 30° aside, to see the
+# objects' sides that the static camera cannot.
+_MODES = {
+    "open": ("open", "static", 0.0),
+    "closed": ("closed", "static", 0.0),
+    "wrist": ("closed", "wrist", 0.0),
+    "multiview": ("closed", "both", 30.0),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Condition:
+    """One way the benchmark's methods get to their grasps: a mode and how things move.
+
+    `name` tells the benchmark's conditions apart in its tables and folders (the values of the
+    swept keys, e.g. "closed-1.33mm"); "" where the benchmark has one condition."""
+
+    mode: str
+    offset_mm: float = 0.0
+    conveyor_mm_s: float = 0.0
+    name: str = ""
+
+
+def _listed(value) -> tuple:
+    return value if isinstance(value, tuple) else (value,)
+
+
 @dataclasses.dataclass(frozen=True)
 class ApproachSection:
     """[approach]: how the gripper gets to the chosen grasp (`reactive.ApproachConfig`).
 
+    `mode`, `offset_mm` and `conveyor_mm_s` take one value or a list: the benchmark runs every
+    combination of them (its conditions, `conditions`) on the same clutters, side by side.
+
     Attributes:
-      mode: "teleport" (the judge puts the pad on the point: the static benchmark), "open"
-        (the gripper moves there in the scene, blind) or "closed" (re-planning on the wrist
-        camera's views at `rate`).
+      mode: "teleport" (the judge puts the pad on the static camera's choice: the static
+        benchmark), "open" (the gripper moves there in the scene, blind: the static camera only),
+        "closed" (the static camera's global choice, then re-planning on the wrist camera's views
+        at `rate`), "wrist" (the wrist camera only: the global choice from its home view too) or
+        "multiview" (the global choice from both cameras' views, then the wrist camera's).
       rate: control steps a second [Hz].
       speed: [m/s] the gripper's largest speed.
       offset_mm: the paper's ‖P_σ‖, a random planar offset of the gripper a control step [mm].
@@ -207,23 +250,50 @@ class ApproachSection:
         approach (objects that really move).
       n_candidates: candidates a wrist view.
       force_threshold: [N] the contact force that stops the descent.
+      realtime: charge each control step's measured planning time to the simulated clock
+        (`ApproachConfig.realtime`; a run then depends on the machine's speed).
     """
 
-    mode: Literal["teleport", "open", "closed"] = "teleport"
+    mode: Mode | tuple[Mode, ...] = "teleport"
     rate: float = 15.0
     speed: float = 0.25
-    offset_mm: float = 0.0
-    conveyor_mm_s: float = 0.0
+    offset_mm: float | tuple[float, ...] = 0.0
+    conveyor_mm_s: float | tuple[float, ...] = 0.0
     n_candidates: int = 64
     force_threshold: float = 5.0
+    realtime: bool = False
 
-    def config(self) -> ApproachConfig | None:
-        if self.mode == "teleport":
+    def conditions(self) -> tuple[Condition, ...]:
+        """Every combination of the listed modes, offsets and conveyor speeds (teleport once:
+        nothing moves under a teleported pad)."""
+        axes = (_listed(self.mode), _listed(self.offset_mm), _listed(self.conveyor_mm_s))
+        for key, values in zip(("mode", "offset_mm", "conveyor_mm_s"), axes):
+            if not values or len(set(values)) != len(values):
+                raise ConfigError(f"approach.{key}: give at least one value, each once")
+        out = []
+        for mode, offset, conveyor in itertools.product(*axes):
+            if mode == "teleport":
+                if any(c.mode == "teleport" for c in out):
+                    continue
+                offset = conveyor = 0.0
+            parts = [mode] if len(axes[0]) > 1 else []
+            if mode != "teleport":
+                parts += [f"{offset:g}mm"] if len(axes[1]) > 1 else []
+                parts += [f"{conveyor:g}mm_s"] if len(axes[2]) > 1 else []
+            out.append(Condition(mode, offset, conveyor, "-".join(parts)))
+        return tuple(out)
+
+    def config(self, condition: Condition | None = None) -> ApproachConfig | None:
+        """The approach of `condition` (default: the first), None for "teleport"."""
+        condition = condition or self.conditions()[0]
+        if condition.mode == "teleport":
             return None
+        loop, first_view, tilt = _MODES[condition.mode]
         return ApproachConfig(
-            mode=self.mode, rate=self.rate, speed=self.speed, offset_mm=self.offset_mm,
-            conveyor=(self.conveyor_mm_s / 1000.0, 0.0), n_candidates=self.n_candidates,
-            force_threshold=self.force_threshold,
+            mode=loop, first_view=first_view, home_tilt_deg=tilt, rate=self.rate, speed=self.speed,
+            offset_mm=condition.offset_mm, conveyor=(condition.conveyor_mm_s / 1000.0, 0.0),
+            n_candidates=self.n_candidates, force_threshold=self.force_threshold,
+            realtime=self.realtime,
         )  # fmt: skip
 
 
@@ -263,7 +333,8 @@ class BenchmarkConfig:
             if not value >= 0:
                 raise ConfigError(f"{key}: must be >= 0, got {value}")
         try:
-            self.approach.config()
+            for condition in self.approach.conditions():
+                self.approach.config(condition)
         except ApproachError as error:
             raise ConfigError(f"approach: {str(error).removeprefix('ApproachConfig: ')}") from None
 
@@ -383,18 +454,25 @@ def _round_seed(config: BenchmarkConfig, level: int, k: int) -> int:
 # Rounds.
 
 
-def _round_path(out: Path, method: str, level: int, k: int) -> Path:
-    return out / "rounds" / method / f"L{level}-{k}.json"
+def _round_path(out: Path, method: str, level: int, k: int, condition: str = "") -> Path:
+    return out / "rounds" / method / condition / f"L{level}-{k}.json"
 
 
-def _run_one(config: BenchmarkConfig, library, scene: Scene, method: str, level: int, k: int):
+def _arms(config: BenchmarkConfig):
+    """(method, condition) of every row of the tables, in order."""
+    return [(m, c) for m in config.methods.names for c in config.approach.conditions()]
+
+
+def _run_one(config: BenchmarkConfig, library, scene: Scene, method: str, level: int, k: int,
+             condition: Condition | None = None):  # fmt: skip
+    condition = condition or config.approach.conditions()[0]
     policy = make_policy(
         method,
         models=_models(config),
         n_candidates=config.methods.n_candidates,
         collision=config.collision_config(),
     )
-    approach = config.approach.config()
+    approach = config.approach.config(condition)
     wrist = None
     if approach is not None and approach.mode == "closed":
         wrist = make_policy(
@@ -415,12 +493,14 @@ def _run_one(config: BenchmarkConfig, library, scene: Scene, method: str, level:
         max_attempts=config.rounds.max_attempts,
     )
     result = run_round(policy, scene, env, rounds, seed=_round_seed(config, level, k))
-    return _round_record(result, method, level, k, scene)
+    return _round_record(result, method, level, k, scene, condition.name)
 
 
-def _round_record(result: RoundResult, method: str, level: int, k: int, scene: Scene) -> dict:
+def _round_record(result: RoundResult, method: str, level: int, k: int, scene: Scene,
+                  condition: str = "") -> dict:  # fmt: skip
     return {
         "method": method,
+        "condition": condition,
         "level": level,
         "clutter": k,
         "scene_seed": scene.seed,
@@ -435,9 +515,9 @@ def _round_record(result: RoundResult, method: str, level: int, k: int, scene: S
 def _pending(config, out: Path, scenes):
     for level in config.scenes.levels:
         for k in range(config.scenes.n_clutters):
-            for method in config.methods.names:
-                if not _round_path(out, method, level, k).exists():
-                    yield method, level, k, scenes[level, k]
+            for method, condition in _arms(config):
+                if not _round_path(out, method, level, k, condition.name).exists():
+                    yield method, condition, level, k, scenes[level, k]
 
 
 def run_benchmark(
@@ -482,15 +562,16 @@ def run_benchmark(
     library, source = _objects(config)
     scenes = _make_scenes(config, library, source, out, say)
     todo = list(_pending(config, out, scenes))
-    total = len(config.scenes.levels) * config.scenes.n_clutters * len(config.methods.names)
+    total = len(config.scenes.levels) * config.scenes.n_clutters * len(_arms(config))
     tick = bar(total - len(todo), total) if bar is not None else (lambda: None)
     if backend == "ray" and todo:
         _run_ray(config, library, todo, out, workers, tick)
     else:
-        for method, level, k, scene in todo:
-            say(f"round: {method}, level {level}, clutter {k + 1}")
-            record = _run_one(config, library, scene, method, level, k)
-            write_json(_round_path(out, method, level, k), record)
+        for method, condition, level, k, scene in todo:
+            label = f"{method} {condition.name}".strip()
+            say(f"round: {label}, level {level}, clutter {k + 1}")
+            record = _run_one(config, library, scene, method, level, k, condition)
+            write_json(_round_path(out, method, level, k, condition.name), record)
             tick()
     return write_results(config, out, library)
 
@@ -504,13 +585,15 @@ def _run_ray(config, library, todo, out: Path, workers: int, tick) -> None:
     remote = ray.remote(_run_one)
     config_ref, library_ref = ray.put(config), ray.put(library)
     pending = {
-        remote.remote(config_ref, library_ref, scene, method, level, k): (method, level, k)
-        for method, level, k, scene in todo
-    }
+        remote.remote(config_ref, library_ref, scene, method, level, k, condition): (
+            method, level, k, condition.name
+        )
+        for method, condition, level, k, scene in todo
+    }  # fmt: skip
     while pending:
         done, _ = ray.wait(list(pending), num_returns=1)
-        method, level, k = pending.pop(done[0])
-        write_json(_round_path(out, method, level, k), ray.get(done[0]))
+        method, level, k, name = pending.pop(done[0])
+        write_json(_round_path(out, method, level, k, name), ray.get(done[0]))
         tick()
 
 
@@ -520,20 +603,25 @@ def _run_ray(config, library, todo, out: Path, workers: int, tick) -> None:
 
 def _records(config: BenchmarkConfig, out: Path) -> list[dict]:
     records = []
-    for method in config.methods.names:
+    for method, condition in _arms(config):
         for level in config.scenes.levels:
             for k in range(config.scenes.n_clutters):
-                path = _round_path(out, method, level, k)
+                path = _round_path(out, method, level, k, condition.name)
                 if path.exists():
-                    records.append(json.loads(path.read_text()))
+                    record = json.loads(path.read_text())
+                    record.setdefault("condition", "")
+                    records.append(record)
     return records
 
 
 def summarize(config: BenchmarkConfig, records: list[dict]) -> list[dict]:
-    """Rows per method × level (and per method over all levels, level "all")."""
+    """Rows per method × condition × level (and over all levels, level "all")."""
     rows = []
-    for method in config.methods.names:
-        mine = [r for r in records if r["method"] == method]
+    for method, condition in _arms(config):
+        mine = [
+            r for r in records
+            if r["method"] == method and r.get("condition", "") == condition.name
+        ]  # fmt: skip
         for level in (*config.scenes.levels, "all"):
             group = [r for r in mine if level == "all" or r["level"] == level]
             attempts = sum(len(r["attempts"]) for r in group)
@@ -550,6 +638,10 @@ def summarize(config: BenchmarkConfig, records: list[dict]) -> list[dict]:
             rows.append(
                 {
                     "method": method,
+                    "condition": condition.name,
+                    "mode": condition.mode,
+                    "offset_mm": condition.offset_mm,
+                    "conveyor_mm_s": condition.conveyor_mm_s,
                     "level": level,
                     "rounds": len(group),
                     "attempts": attempts,
@@ -565,12 +657,105 @@ def summarize(config: BenchmarkConfig, records: list[dict]) -> list[dict]:
                     "removed": removed,
                     "declutter_rate": round(100 * removed / objects, 1) if objects else None,
                     "paper_success_rate": "<33.3" if paper_value is None else paper_value,
+                    "failures": _failures(group),
                     "candidates": _median(
                         [a["n_candidates"] for r in group for a in r["attempts"]]
                     ),
                 }
             )
     return rows
+
+
+def _failures(records: list[dict]) -> str:
+    """The failed attempts' reasons, most frequent first: "no seal 3, missed 1"."""
+    reasons = Counter(
+        a["outcome"].get("reason", "?") for r in records for a in r["attempts"]
+        if not a["outcome"].get("success", False)
+    )  # fmt: skip
+    return ", ".join(f"{reason} {n}" for reason, n in reasons.most_common())
+
+
+def _label(method: str, condition: Condition, config: BenchmarkConfig) -> str:
+    name = condition.name
+    return " · ".join(filter(None, (method if len(config.methods.names) > 1 else "", name))) or method
+
+
+def _motion_panels(config: BenchmarkConfig, rows: list[dict]):
+    """The Fig. 16 form: for each swept motion (offset, conveyor), success over all levels
+    against it, one series per method and mode, the other motion at its first value."""
+    section = config.approach
+    offsets, conveyors = _listed(section.offset_mm), _listed(section.conveyor_mm_s)
+    swept = [(key, label, values, other, first)
+             for key, label, values, other, first in (
+                 ("offset_mm", "‖P_σ‖ [mm / control step]", offsets, "conveyor_mm_s", conveyors[0]),
+                 ("conveyor_mm_s", "conveyor [mm/s]", conveyors, "offset_mm", offsets[0]))
+             if len(values) > 1]  # fmt: skip
+    panels = []
+    for key, xlabel, values, other, first in swept:
+        series = {}
+        for method in config.methods.names:
+            for mode in _listed(section.mode):
+                if mode == "teleport":
+                    continue
+                points = [
+                    (r[key], r) for r in rows
+                    if r["method"] == method and r["mode"] == mode and r["level"] == "all"
+                    and r[other] == first and r[key] in values
+                ]  # fmt: skip
+                label = f"{method} {mode}" if len(config.methods.names) > 1 else mode
+                series[label] = sorted(points, key=lambda p: p[0])
+        panels.append((xlabel, series))
+    return panels
+
+
+def _motion_md(panels) -> str:
+    lines = ["Grasp success over all levels against how things move (95 % Wilson interval).", ""]
+    for xlabel, series in panels:
+        lines += [f"| {xlabel} | series | successes / attempts | success rate [%] | failures |",
+                  "|---|---|---|---|---|"]  # fmt: skip
+        for label, points in series.items():
+            for x, r in points:
+                rate = "–" if r["success_rate"] is None else (
+                    f"{r['success_rate']:.1f} ({r['ci_low']:.0f}–{r['ci_high']:.0f})"
+                )  # fmt: skip
+                lines.append(f"| {x:g} | {label} | {r['successes']}/{r['attempts']} | {rate} | "
+                             f"{r['failures'] or '—'} |")  # fmt: skip
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _figures(config: BenchmarkConfig, out: Path, rows: list[dict]) -> None:
+    """With more than one condition: success per level, one bar per method and condition
+    (`levels.png`, the Fig. 17 form); with a motion swept, success against it (`motion.png` and
+    `motion.md`, the Fig. 16 form)."""
+    from vacgrasp_jax.viz import plot_success_against, plot_success_by_level
+
+    arms = _arms(config)
+    if len(arms) < 2:
+        return
+    series = {
+        _label(method, condition, config): [
+            r for r in rows
+            if r["method"] == method and r["condition"] == condition.name and r["level"] != "all"
+        ]  # fmt: skip
+        for method, condition in arms
+    }
+    references = {}
+    for method in config.methods.names:
+        paper = PAPER_TABLE_II.get(method)
+        if paper is None:
+            continue
+        static = {lv: v for lv, v in zip(LEVELS, paper) if v is not None}
+        references[f"paper, {method} (Table II)"] = static
+        if method == "gacnn-se3" and "multiview" in _listed(config.approach.mode):
+            references["paper, multi-view (Fig. 17)"] = {
+                lv: static[lv] + gain for lv, gain in PAPER_MULTIVIEW_GAIN.items()
+            }
+    plot_success_by_level(series, out / "levels.png", references=references)
+    panels = _motion_panels(config, rows)
+    if panels:
+        plot_success_against(panels, out / "motion.png")
+        atomic_write_bytes(out / "motion.md", _motion_md(panels).encode())
 
 
 def _median(values):
@@ -587,10 +772,13 @@ def _table_md(config: BenchmarkConfig, rows: list[dict]) -> str:
         head,
         "|---" * (len(levels) + 2) + "|",
     ]
-    for method in config.methods.names:
+    for method, condition in _arms(config):
         cells = []
         for lv in (*levels, "all"):
-            row = next(r for r in rows if r["method"] == method and r["level"] == lv)
+            row = next(
+                r for r in rows
+                if r["method"] == method and r["condition"] == condition.name and r["level"] == lv
+            )  # fmt: skip
             if row["success_rate"] is None:
                 cell = "–"
             else:
@@ -601,7 +789,8 @@ def _table_md(config: BenchmarkConfig, rows: list[dict]) -> str:
             elif row["paper_success_rate"] != "":
                 cell += f" / {row['paper_success_rate']}"
             cells.append(cell)
-        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+        label = f"{method} · {condition.name}" if condition.name else method
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
     beyond = [r for r in rows if r["level"] == "all" and r["beyond_gripper"]]
     if beyond:
         lines += [
@@ -611,7 +800,8 @@ def _table_md(config: BenchmarkConfig, rows: list[dict]) -> str:
             "",
         ]
         lines += [
-            f"- {r['method']}: {r['beyond_gripper']} of {r['attempts']} attempts; "
+            f"- {' · '.join(filter(None, (r['method'], r['condition'])))}: "
+            f"{r['beyond_gripper']} of {r['attempts']} attempts; "
             f"{r['success_rate_holdable']} %"
             for r in beyond
         ]
@@ -620,14 +810,17 @@ def _table_md(config: BenchmarkConfig, rows: list[dict]) -> str:
 
 def _timings(config: BenchmarkConfig, records: list[dict]) -> list[dict]:
     rows = []
-    for method in config.methods.names:
-        attempts = [a for r in records if r["method"] == method for a in r["attempts"]]
+    for method, condition in _arms(config):
+        attempts = [
+            a for r in records
+            if r["method"] == method and r["condition"] == condition.name for a in r["attempts"]
+        ]  # fmt: skip
         stages = sorted({s for a in attempts for s in a["seconds"]})
         for stage in stages:
             values = [a["seconds"][stage] for a in attempts if stage in a["seconds"]]
             rows.append(
-                {"method": method, "stage": stage, "median_s": round(_median(values), 4),
-                 "count": len(values)}
+                {"method": method, "condition": condition.name, "stage": stage,
+                 "median_s": round(_median(values), 4), "count": len(values)}
             )  # fmt: skip
     return rows
 
@@ -649,16 +842,15 @@ def write_results(config: BenchmarkConfig, out: str | os.PathLike, library=None)
     lines = []
     for r in records:
         for a in r["attempts"]:
-            lines.append(
-                json.dumps(
-                    {"method": r["method"], "level": r["level"], "clutter": r["clutter"], **a}
-                )
-            )
+            head = {"method": r["method"], "condition": r["condition"], "level": r["level"],
+                    "clutter": r["clutter"]}  # fmt: skip
+            lines.append(json.dumps({**head, **a}))
     atomic_write_bytes(out / "attempts.jsonl", ("\n".join(lines) + "\n").encode())
     rows = summarize(config, records)
     atomic_write_bytes(out / "table.csv", _csv(rows))
     atomic_write_bytes(out / "table.md", _table_md(config, rows).encode())
     atomic_write_bytes(out / "timings.csv", _csv(_timings(config, records)))
+    _figures(config, out, rows)
     if library is not None:
         _pictures(out, records, library)
     return {"rows": rows, "rounds": len(records)}
@@ -668,10 +860,11 @@ def _pictures(out: Path, records: list[dict], library) -> None:
     from vacgrasp_jax.viz import plot_round
 
     for r in records:
-        path = out / "pictures" / r["method"] / f"L{r['level']}-{r['clutter']}.png"
+        path = out / "pictures" / r["method"] / r["condition"] / f"L{r['level']}-{r['clutter']}.png"
         if path.exists():
             continue
         path.parent.mkdir(parents=True, exist_ok=True)
         scene = load_scene(_scene_path(out, r["level"], r["clutter"]))
-        plot_round(scene, library, r["attempts"], path, title=f"{r['method']}, level {r['level']}, "
+        label = " ".join(filter(None, (r["method"], r["condition"])))
+        plot_round(scene, library, r["attempts"], path, title=f"{label}, level {r['level']}, "
                    f"clutter {r['clutter'] + 1}: {r['successes']}/{len(r['attempts'])} grasps")  # fmt: skip

@@ -1,7 +1,7 @@
 """The control step and a round of clutter removal.
 
 A control step is `state, attempt = step(policy, state, env)`: observe the scene from the static
-camera, let the policy rank grasps, choose the best, act (the judge executes it on the true scene)
+camera (or the wrist camera's home, or both: `ApproachConfig.first_view`), let the policy rank grasps, choose the best, act (the judge executes it on the true scene)
 and, on success, remove the object and let the rest settle again (`scenes.remove_object`). Each
 stage is timed. A failed attempt leaves the scene as it was (the judge lifts on a copy of the
 physics), so the next step sees the same objects with a fresh noise and candidate draw.
@@ -26,9 +26,15 @@ import trimesh
 from vacgrasp_jax.files import json_safe
 from vacgrasp_jax.grasping.judge import JudgeConfig, JudgeWorld
 from vacgrasp_jax.grasping.policies import Policy
-from vacgrasp_jax.grasping.reactive import ApproachConfig, approach_attempt, shifted
+from vacgrasp_jax.grasping.reactive import (
+    ApproachConfig,
+    approach_attempt,
+    first_views,
+    plan_views,
+    shifted,
+)
 from vacgrasp_jax.grasping.scenes import Scene, remove_object
-from vacgrasp_jax.grasping.view import ViewConfig, observe_scene, scene_faces
+from vacgrasp_jax.grasping.view import ViewConfig, scene_faces
 
 __all__ = ["Attempt", "Env", "RoundConfig", "RoundResult", "RoundState", "run_round", "step"]
 
@@ -59,6 +65,7 @@ class Env:
         the gripper moves there in the scene (`reactive.approach_attempt`), in open or closed
         loop, and is judged where it got to.
       wrist_policy: the policy planning on the wrist views in closed loop.
+      on_step: called after each control step of an approach (`reactive.approach_attempt`).
     """
 
     library: Mapping[str, trimesh.Trimesh]
@@ -67,6 +74,7 @@ class Env:
     cache_dir: str | os.PathLike | None | bool = True
     approach: ApproachConfig | None = None
     wrist_policy: Policy | None = None
+    on_step: Callable | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,9 +153,11 @@ def step(policy: Policy, state: RoundState, env: Env) -> tuple[RoundState, Attem
             state.scene, env.library, config=env.judge, cache_dir=env.cache_dir
         )
         lap("world")
-    view = observe_scene(state.scene, env.library, env.view, noise_seed, state.n_faces)
+    views = first_views(
+        state.scene, env.library, env.view, env.approach, noise_seed, state.n_faces
+    )
     lap("observe")
-    ranked = policy(view, plan_seed, world)
+    ranked = plan_views(policy, views, plan_seed, world)
     for stage, s in ranked.seconds.items():
         if stage != "total":
             seconds[f"plan.{stage}"] = round(s, 4)
@@ -159,7 +169,8 @@ def step(policy: Policy, state: RoundState, env: Env) -> tuple[RoundState, Attem
     else:
         point, approach, score = ranked.centers[0], ranked.approaches[0], ranked.scores[0]
         if env.approach is not None:
-            moved, outcome = _move_and_judge(state, env, (point, approach), plan_seed, lap)
+            late = seconds.get("observe", 0.0) + seconds["plan"]
+            moved, outcome = _move_and_judge(state, env, (point, approach), plan_seed, late, lap)
         else:
             outcome = json_safe(world.judge(point, approach).to_dict())
         for stage, s in outcome.pop("stage_s", {}).items():
@@ -209,13 +220,13 @@ def step(policy: Policy, state: RoundState, env: Env) -> tuple[RoundState, Attem
     return state, attempt
 
 
-def _move_and_judge(state: RoundState, env: Env, first, seed: int, lap):
-    """Move the gripper to the grasp `first` and judge it where it got to (`Env.approach`):
-    (the scene the round goes on in, its judge's world where the judged one serves, else None),
-    and the outcome with the approach's log."""
+def _move_and_judge(state: RoundState, env: Env, first, seed: int, late: float, lap):
+    """Move the gripper to the grasp `first`, planned `late` seconds ago, and judge it where it
+    got to (`Env.approach`): (the scene the round goes on in, its judge's world where the judged
+    one serves, else None), and the outcome with the approach's log."""
     result = approach_attempt(
         state.scene, env.library, first, env.wrist_policy, env.approach, env.judge, env.view,
-        seed=seed, cache_dir=env.cache_dir,
+        seed=seed, cache_dir=env.cache_dir, late=late, on_step=env.on_step,
     )  # fmt: skip
     lap("approach")
     world = JudgeWorld.from_scene(

@@ -3,8 +3,9 @@
 `loop.step` plans once from the static camera and the judge puts the pad on the chosen point.
 Here the pad gets there. One attempt (`approach_attempt`):
 
-  1. The static camera's view gives the global choice, as in `loop.step` (the same policy, seeds
-     and collision filter).
+  1. The global choice comes from the static camera's view, as in `loop.step` (the same policy,
+     seeds and collision filter), or (`first_view`) from the wrist camera's view at its home pose
+     above the clutter (`home_pose`), or from both views' candidates pooled (`first_views`).
   2. The gripper (`physics.GripperBody`: the pad and cushion, and the rigid body behind them, the
      judge's `JudgeConfig` geometry) starts `start_distance` back along that grasp's approach and
      moves in the MuJoCo scene as a kinematic body at most `speed` fast, its speed changing by at
@@ -36,7 +37,11 @@ Objects that really move: with `conveyor` the whole clutter slides on the table 
 planar velocity during the approach. The target moves with the object under it between views,
 and where the camera is too near to see, on at the object's estimated velocity.
 
-Everything random comes from the attempt's seed, so an attempt is deterministic given it.
+Real time (`realtime`): a control step lasts as long as its observation and planning took where
+that is longer than 1/`rate`, and the world (the conveyor, the gripper's motion) moves on
+meanwhile, as dynamic-grasping benchmarks charge a planner's compute. A real-time attempt depends
+on the machine's speed; otherwise everything random comes from the attempt's seed, and an attempt
+is deterministic given it.
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections import Counter
 from typing import Literal
 
 import numpy as np
@@ -53,9 +59,10 @@ from vacgrasp_jax.errors import VacgraspError
 from vacgrasp_jax.geometry import frame_from_approach
 from vacgrasp_jax.grasping.judge import JudgeConfig, JudgeWorld
 from vacgrasp_jax.grasping.physics import GripperBody, _Simulation
+from vacgrasp_jax.grasping.policies import RankedGrasps, collision_free
 from vacgrasp_jax.grasping.scenes import Scene, scene_bodies
-from vacgrasp_jax.grasping.view import ViewConfig, observe_scene
-from vacgrasp_jax.world.camera import Camera
+from vacgrasp_jax.grasping.view import SceneView, ViewConfig, observe_scene
+from vacgrasp_jax.world.camera import Camera, look_at
 
 __all__ = [
     "WRIST_L515",
@@ -63,9 +70,12 @@ __all__ = [
     "ApproachError",
     "ApproachResult",
     "approach_attempt",
+    "first_views",
     "gripper_body",
+    "home_pose",
     "judge_reached",
     "near_the_path",
+    "plan_views",
     "shifted",
     "wrist_pose",
 ]
@@ -95,6 +105,15 @@ class ApproachConfig:
 
     Attributes:
       mode: "closed" (the wrist camera re-plans at every step) or "open" (the static choice).
+      first_view: where the global choice is planned: "static" (the static camera), "wrist"
+        (the wrist camera at `home_pose`: the wrist camera only) or "both" (the two views'
+        candidates pooled, each checked against both clouds: multi-view).
+      home_distance: [m] the wrist camera's distance from the table's centre at its home pose.
+      home_tilt_deg: [deg] its tilt there from straight down, toward +y (tilted, it sees the
+        objects' sides facing -y, which a static camera above does not; an SE(2) grasp planned
+        on its view approaches along its axis).
+      realtime: charge each step's measured observation and planning time to the simulated
+        clock where it is longer than a control step (see the module doc).
       rate: control steps a second of simulated time.
       speed: the gripper's largest speed [m/s] (the paper's 250 mm/s).
       accel: its largest change of speed [m/s²].
@@ -123,6 +142,10 @@ class ApproachConfig:
     """
 
     mode: Literal["closed", "open"] = "closed"
+    first_view: Literal["static", "wrist", "both"] = "static"
+    home_distance: float = 0.55
+    home_tilt_deg: float = 0.0
+    realtime: bool = False
     rate: float = 15.0
     speed: float = 0.25
     accel: float = 2.0
@@ -146,7 +169,14 @@ class ApproachConfig:
         problems = []
         if self.mode not in ("closed", "open"):
             problems.append(f"mode must be 'closed' or 'open', got {self.mode!r}")
-        names = ("rate", "speed", "accel", "start_distance", "force_threshold", "scope", "cull")
+        if self.first_view not in ("static", "wrist", "both"):
+            problems.append(
+                f"first_view must be 'static', 'wrist' or 'both', got {self.first_view!r}"
+            )
+        if not 0 <= self.home_tilt_deg < 90:
+            problems.append(f"home_tilt_deg must be in [0, 90), got {self.home_tilt_deg!r}")
+        names = ("rate", "speed", "accel", "start_distance", "force_threshold", "scope", "cull",
+                 "home_distance")  # fmt: skip
         for name in names:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
@@ -283,6 +313,63 @@ def _track(target, ranked, config: ApproachConfig):
     return target, float(ranked.scores[pick])
 
 
+def home_pose(config: ApproachConfig) -> np.ndarray:
+    """(4, 4) camera-to-world pose of the wrist camera at its home: `home_distance` from the
+    table's centre, tilted `home_tilt_deg` from straight down toward +y, looking at the centre."""
+    tilt = math.radians(config.home_tilt_deg)
+    eye = config.home_distance * np.array([0.0, -math.sin(tilt), math.cos(tilt)])
+    return np.asarray(look_at(eye, np.zeros(3)), np.float64)
+
+
+def first_views(scene: Scene, library, view: ViewConfig, config: ApproachConfig | None,
+                seed: int, n_faces: int = 0) -> list[SceneView]:  # fmt: skip
+    """The views the global choice is planned on (`config.first_view`; None: the static
+    camera's): the static camera's, the wrist camera's at `home_pose`, or both. `seed` is the
+    static view's noise; the wrist's is drawn from it."""
+    which = "static" if config is None else config.first_view
+    views = []
+    if which in ("static", "both"):
+        views.append(observe_scene(scene, library, view, seed, n_faces))
+    if which in ("wrist", "both"):
+        wrist = dataclasses.replace(view, camera=config.camera)
+        noise = int(np.random.SeedSequence([seed, 1]).generate_state(1)[0])
+        views.append(observe_scene(scene, library, wrist, noise, n_faces, pose=home_pose(config)))
+    return views
+
+
+def plan_views(policy, views: list[SceneView], seed: int, truth=None) -> RankedGrasps:
+    """The policy's grasps on `views`, pooled best first. With more than one view each view's
+    grasps are also checked against the other views' clouds (the policy's collision filter):
+    the gripper must clear everything any camera saw."""
+    if len(views) == 1:
+        return policy(views[0], seed, truth)
+    collision = getattr(policy, "collision", None)
+    rankings = []
+    for i, mine in enumerate(views):
+        ranked = policy(mine, (seed + i) % 2**31, truth)
+        rejected, seconds = Counter(ranked.n_rejected), Counter(ranked.seconds)
+        for other in views[:i] + views[i + 1 :]:
+            before = ranked.seconds.get("collision", 0.0)
+            ranked = collision_free(ranked, other, collision)
+            rejected.update(ranked.n_rejected)
+            seconds["collision"] += ranked.seconds.get("collision", 0.0) - before
+        rankings.append(dataclasses.replace(ranked, n_rejected=dict(rejected), seconds=seconds))
+    scores = np.concatenate([r.scores for r in rankings])
+    order = np.argsort(-scores, kind="stable")
+    total_seconds, total_rejected = Counter(), Counter()
+    for r in rankings:
+        total_seconds.update(r.seconds)
+        total_rejected.update(r.n_rejected)
+    return RankedGrasps(
+        centers=np.concatenate([r.centers for r in rankings])[order],
+        approaches=np.concatenate([r.approaches for r in rankings])[order],
+        scores=scores[order],
+        n_candidates=sum(r.n_candidates for r in rankings),
+        seconds=dict(total_seconds),
+        n_rejected=dict(total_rejected),
+    )
+
+
 def approach_attempt(
     scene: Scene,
     library,
@@ -293,10 +380,17 @@ def approach_attempt(
     view: ViewConfig = ViewConfig(),
     seed: int = 0,
     cache_dir=True,
+    late: float = 0.0,
+    on_step=None,
 ) -> ApproachResult:
     """Move the gripper from `start_distance` behind the grasp `first` (center, approach), the
-    static view's choice, until contact (see the module doc); `wrist_policy` plans on the wrist
-    views in closed loop (any `policies.Policy`; its `n_candidates` should be `config`'s)."""
+    global choice, until contact (see the module doc); `wrist_policy` plans on the wrist views in
+    closed loop (any `policies.Policy`; its `n_candidates` should be `config`'s).
+
+    `late` [s]: how long ago the global choice's view was taken (real time: the conveyor went
+    on meanwhile). `on_step(record, wrist_view, ranked, sim)` is called after each control step
+    with its log record, the wrist view and its ranked candidates (None where there was none),
+    and the simulation (`reactive_video` draws them)."""
     if config.mode == "closed" and wrist_policy is None:
         raise ApproachError("approach_attempt: the closed loop needs a wrist_policy")
     rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
@@ -307,21 +401,26 @@ def approach_attempt(
     bodies = scene_bodies(scene, library, cache_dir)
     body = gripper_body(judge)
     sim = _Simulation(bodies, judge.physics, gripper=body)
-    substeps = max(1, round(config.dt / judge.physics.timestep))
+    timestep = judge.physics.timestep
     wrist = dataclasses.replace(view, camera=config.camera)
     target = (np.asarray(first[0], np.float64), np.asarray(first[1], np.float64))
     target = (target[0], target[1] / np.linalg.norm(target[1]))
     believed = target[0] - config.start_distance * target[1]  # the pad's centre
     drift, velocity, seen_object = np.zeros(3), np.zeros(3), None
-    conveyor = np.array([*config.conveyor, 0.0]) * judge.physics.timestep
-    speed, steps, collided, stopped = 0.0, [], [], "steps"
+    belt = np.array([*config.conveyor, 0.0])  # [m/s]
+    carried = np.zeros(3)
+    if config.realtime and late > 0 and belt.any():
+        carried = belt * late
+        sim.shift(carried)
+    speed, steps, collided, stopped, clock = 0.0, [], [], "steps", 0.0
+    dt = config.dt  # the last control step's length: the time between two views
     frame = np.asarray(frame_from_approach(target[1]))
-    for k in range(config.max_steps):
-        record = {"t": round(k * config.dt, 6)}
+    for _ in range(config.max_steps):
+        record = {"t": round(clock, 6)}
         tic = time.perf_counter()
         real = believed + drift
         camera = wrist_pose(real, frame, config.camera_offset)
-        score = None
+        score = observed = ranked = None
         if config.mode == "closed":
             seen = float(np.dot(target[0] - camera[:3, 3], camera[:3, 2]))
             if seen > config.camera.near + 0.01:
@@ -338,7 +437,7 @@ def approach_attempt(
                         shift = np.array([*(now - was), 0.0])
                         target = (target[0] + shift, target[1])
                         gain = config.velocity_gain
-                        velocity = (1 - gain) * velocity + gain * shift / config.dt
+                        velocity = (1 - gain) * velocity + gain * shift / dt
                 seen_object = found
                 near = np.linalg.norm(observed.points - target[0], axis=-1) < config.scope
                 observed = dataclasses.replace(observed, mask=observed.mask & near)
@@ -348,17 +447,21 @@ def approach_attempt(
                     frame = np.asarray(frame_from_approach(target[1]))
             else:  # too near to see: the target goes on as the object has been moving
                 target = (target[0] + velocity * config.dt, target[1])
-        record["plan_s"] = round(time.perf_counter() - tic, 4)
+        plan_s = time.perf_counter() - tic
+        record["plan_s"] = round(plan_s, 4)
+        # A control step lasts 1/rate, or in real time as long as the step's planning took.
+        dt = max(config.dt, plan_s) if config.realtime else config.dt
+        substeps = max(1, round(dt / timestep))
         # Toward the target, aiming `overshoot` past it along the approach: contact stops the
         # pad before that where there is a surface.
         goal = target[0] + config.overshoot * target[1]
         to_go = goal - believed
         distance = float(np.linalg.norm(to_go))
-        speed = min(config.speed, speed + config.accel * config.dt,
+        speed = min(config.speed, speed + config.accel * dt,
                     math.sqrt(2 * config.accel * distance))  # fmt: skip
         start = believed.copy()
-        believed = believed + to_go * min(1.0, speed * config.dt / max(distance, 1e-12))
-        arrived = distance <= speed * config.dt + 1e-9
+        believed = believed + to_go * min(1.0, speed * dt / max(distance, 1e-12))
+        arrived = distance <= speed * dt + 1e-9
         if config.offset_mm > 0:
             angle = rng.uniform(0, 2 * math.pi)
             drift = drift + config.offset_mm * 1e-3 * np.array(
@@ -369,8 +472,9 @@ def approach_attempt(
         for j in range(substeps):
             pad = start + drift + (believed - start) * (j + 1) / substeps
             sim.set_gripper(pad, quaternion)
-            if conveyor.any():
-                sim.shift(conveyor)
+            if belt.any():
+                sim.shift(belt * timestep)
+                carried = carried + belt * timestep
             sim.mujoco.mj_step(sim.model, sim.data)
             force, touches = sim.gripper_contacts()
             hits = ["table" if o is None else o for part, o in touches if part == "body"]
@@ -388,16 +492,18 @@ def approach_attempt(
                 else:
                     stopped = "contact"
                 break
+        clock += substeps * timestep
         real = pad
         record.update(center=[round(float(x), 5) for x in real],
                       target=[round(float(x), 5) for x in target[0]], score=score,
                       force=[round(float(x), 3) for x in force])  # fmt: skip
         steps.append(record)
+        if on_step is not None:
+            on_step(record, observed, ranked, sim)
         if stopped == "steps" and arrived:
             stopped = "overshoot"
         if stopped != "steps":
             break
-    carried = conveyor * sim.data.time / judge.physics.timestep
     return ApproachResult(
         real, frame[2].copy(), stopped, collided, steps, _posed(scene, sim), carried
     )
