@@ -677,7 +677,9 @@ def _failures(records: list[dict]) -> str:
 
 def _label(method: str, condition: Condition, config: BenchmarkConfig) -> str:
     name = condition.name
-    return " · ".join(filter(None, (method if len(config.methods.names) > 1 else "", name))) or method
+    return (
+        " · ".join(filter(None, (method if len(config.methods.names) > 1 else "", name))) or method
+    )
 
 
 def _motion_panels(config: BenchmarkConfig, rows: list[dict]):
@@ -735,7 +737,8 @@ def _figures(config: BenchmarkConfig, out: Path, rows: list[dict]) -> None:
         return
     series = {
         _label(method, condition, config): [
-            r for r in rows
+            r
+            for r in rows
             if r["method"] == method and r["condition"] == condition.name and r["level"] != "all"
         ]  # fmt: skip
         for method, condition in arms

@@ -153,9 +153,7 @@ def step(policy: Policy, state: RoundState, env: Env) -> tuple[RoundState, Attem
             state.scene, env.library, config=env.judge, cache_dir=env.cache_dir
         )
         lap("world")
-    views = first_views(
-        state.scene, env.library, env.view, env.approach, noise_seed, state.n_faces
-    )
+    views = first_views(state.scene, env.library, env.view, env.approach, noise_seed, state.n_faces)
     lap("observe")
     ranked = plan_views(policy, views, plan_seed, world)
     for stage, s in ranked.seconds.items():
