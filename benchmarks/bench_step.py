@@ -85,7 +85,7 @@ def _wrist_step(scene, library, predictor, n, mode, seed, target, sim):
     for _ in range(round(config.dt / JudgeConfig().physics.timestep)):
         sim.set_gripper(pad, quaternion)
         sim.mujoco.mj_step(sim.model, sim.data)
-        sim.gripper_contacts()
+        sim.gripper_contacts(about=pad)
     times["physics"] = time.perf_counter() - clock
     times["total"] = sum(times.values())
     return times

@@ -15,6 +15,7 @@ from vacgrasp_jax.cli import main
 from vacgrasp_jax.data.config import ConfigError
 from vacgrasp_jax.grasping.benchmark import (
     PAPER_TABLE_II,
+    ApproachSection,
     BenchmarkConfig,
     BenchmarkError,
     JudgeSection,
@@ -25,6 +26,7 @@ from vacgrasp_jax.grasping.benchmark import (
     run_benchmark,
     summarize,
     wilson_interval,
+    write_results,
 )
 from vacgrasp_jax.grasping.loop import Env, RoundConfig, run_round
 from vacgrasp_jax.grasping.policies import (
@@ -144,6 +146,53 @@ def test_summary_rows_count_and_compare_with_the_paper():
     assert one["success_rate_holdable"] == 66.7
 
 
+def test_conditions_are_every_combination_of_the_listed_values():
+    one = ApproachSection(mode="closed", offset_mm=1.33).conditions()
+    assert [(c.mode, c.offset_mm, c.name) for c in one] == [("closed", 1.33, "")]
+    section = ApproachSection(mode=("closed", "teleport", "open"), offset_mm=(0.0, 2.67))
+    names = [c.name for c in section.conditions()]
+    assert names == ["closed-0mm", "closed-2.67mm", "teleport", "open-0mm", "open-2.67mm"]
+    wrist = ApproachSection(mode="wrist").config()
+    assert (wrist.mode, wrist.first_view, wrist.home_tilt_deg) == ("closed", "wrist", 0.0)
+    both = ApproachSection(mode="multiview").config()
+    assert (both.mode, both.first_view, both.home_tilt_deg) == ("closed", "both", 30.0)
+    assert ApproachSection().config() is None  # teleport
+    with pytest.raises(ConfigError, match="offset_mm"):
+        ApproachSection(offset_mm=(1.0, 1.0)).conditions()
+    with pytest.raises(ConfigError, match="rate"):
+        dataclasses.replace(CONFIG, approach=ApproachSection(mode=("open", "closed"), rate=0.0))
+
+
+def test_a_sweep_writes_its_figures_and_the_motion_table(tmp_path):
+    """Rounds of two modes at two offsets: the tables get a row each, with its failures, and
+    levels.png, motion.png and motion.md are written (from the round files alone)."""
+    approach = ApproachSection(mode=("wrist", "open"), offset_mm=(0.0, 2.67))
+    config = dataclasses.replace(
+        CONFIG, methods=MethodsSection(names=("gacnn-se2",)), approach=approach
+    )
+    win = {"n_candidates": 64, "seconds": {}, "outcome": {"success": True}}
+    lost = {"n_candidates": 64, "seconds": {}, "outcome": {"success": False, "reason": "missed"}}
+    for c, attempts in zip(approach.conditions(), ([win, win], [win, lost], [win], [lost, lost])):
+        for level in (1, 2):
+            record = {"method": "gacnn-se2", "condition": c.name, "level": level, "clutter": 0,
+                      "objects": 3, "removed": ["a"], "successes": sum(a is win for a in attempts),
+                      "attempts": attempts}  # fmt: skip
+            path = tmp_path / "rounds" / "gacnn-se2" / c.name / f"L{level}-0.json"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(record))
+    summary = write_results(config, tmp_path)
+    rows = {(r["condition"], r["level"]): r for r in summary["rows"]}
+    assert rows["open-2.67mm", "all"]["successes"] == 0
+    assert rows["open-2.67mm", "all"]["failures"] == "missed 4"
+    assert rows["wrist-2.67mm", 1]["success_rate"] == 50.0
+    assert (tmp_path / "levels.png").stat().st_size > 0
+    assert (tmp_path / "motion.png").stat().st_size > 0
+    motion = (tmp_path / "motion.md").read_text()
+    assert "| 2.67 | wrist | 2/4 | 50.0 (15–85) | missed 2 |" in motion
+    assert "| 0 | open | 2/2 | 100.0 (34–100) | — |" in motion
+    assert "gacnn-se2 · open-2.67mm" in (tmp_path / "table.md").read_text()
+
+
 def test_bad_configs_are_refused_in_one_line():
     with pytest.raises(ConfigError, match="unknown"):
         dataclasses.replace(CONFIG, methods=MethodsSection(names=("gqcnn",)))
@@ -187,6 +236,22 @@ def test_benchmark_writes_its_files(finished):
         assert len(r["removed"]) == r["successes"]
     table = (out / "table.md").read_text()
     assert "| center |" in table and "/ 100.0" in table  # ours beside the paper's 100 % at L1
+
+
+@pytest.mark.slow  # a whole benchmark run (~70 s), shared by these four
+def test_a_finished_rounds_video_is_made_without_changing_it(finished, tmp_path):
+    """`videos=1` on a finished run: the first round runs again to be filmed (the pad teleports
+    here: its choice and verdict a frame each), and its files stay the same."""
+    out, _ = finished
+    again = tmp_path / "again"
+    shutil.copytree(out, again)
+    run_benchmark(CONFIG, again, videos=1)
+    gif = again / "videos" / "center" / "L1-0.gif"
+    assert gif.stat().st_size > 0
+    assert not (again / "videos" / "center" / "L2-0.gif").exists()
+    for name in ("table.md", "table.csv"):
+        assert (again / name).read_bytes() == (out / name).read_bytes()
+    assert _untimed(again / "attempts.jsonl") == _untimed(out / "attempts.jsonl")
 
 
 @pytest.mark.slow  # a whole benchmark run (~70 s), shared by these four

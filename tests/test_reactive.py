@@ -90,6 +90,23 @@ def test_contact_stops_the_descent_on_a_flat_box(box_scene):
     assert reached.q == pytest.approx(planned.q, abs=0.02)
 
 
+def test_the_wrench_on_the_pad_has_the_torque_of_where_it_touches(box_scene):
+    """Centred on the box's top, the contact's torque about the pad's centre is nearly nil (a
+    lever under 5 mm); hanging 15 mm over the box's +x edge, the top pushes on the pad's −x
+    part: a torque about +y of the force times a lever of a few millimetres (MuJoCo's few
+    cylinder–box contact points are not symmetric across y, so the torque about x is not nil)."""
+    scene, library = box_scene
+    config = reactive.ApproachConfig(mode="open")
+    levers = []
+    for x in (0.005, 0.035):
+        result = reactive.approach_attempt(scene, library, (np.array([x, 0.0, 0.06]), DOWN), None, config)  # fmt: skip
+        assert result.stopped == "contact"
+        force, torque = (np.array(result.steps[-1][k]) for k in ("force", "torque"))
+        levers.append(torque / force[2])
+    assert np.linalg.norm(levers[0]) < 0.005
+    assert 0.003 < levers[1][1] < 0.015
+
+
 def test_a_collision_on_the_way_is_detected():
     """A tower beside the box: a tilted approach whose body passes through it is stopped as a
     collision, naming the tower; a straight one clears it."""
@@ -163,7 +180,7 @@ def test_a_round_moves_the_gripper_and_logs_every_control_step(box_scene):
     assert attempt.success and result.removed == ("box",)
     log = attempt.outcome["approach"]
     assert log["stopped"] == "contact" and len(log["steps"]) >= 10
-    assert {"t", "center", "target", "score", "force", "plan_s"} <= log["steps"][0].keys()
+    assert {"t", "center", "approach", "target", "score", "force", "torque", "plan_s"} <= log["steps"][0].keys()
     assert "approach" in attempt.seconds
 
 
@@ -190,3 +207,69 @@ def test_the_closed_loop_follows_a_clutter_on_a_conveyor(box_scene):
         assert box[0] > 0.04  # it moved
         miss[mode] = np.linalg.norm(result.center[:2] - box)
     assert miss["open"] > 0.04 and miss["closed"] < 0.015
+
+
+def test_the_wrist_cameras_home_looks_at_the_tables_centre():
+    down = reactive.home_pose(reactive.ApproachConfig())
+    np.testing.assert_allclose(down[:3, 3], [0.0, 0.0, 0.55], atol=1e-6)
+    np.testing.assert_allclose(down[:3, 2], [0.0, 0.0, -1.0], atol=1e-6)
+    aside = reactive.home_pose(reactive.ApproachConfig(home_tilt_deg=30.0))
+    eye = aside[:3, 3]
+    assert np.linalg.norm(eye) == pytest.approx(0.55) and eye[1] < 0  # from −y
+    np.testing.assert_allclose(aside[:3, 2], -eye / np.linalg.norm(eye), atol=1e-6)
+    assert float(np.degrees(np.arccos(-aside[2, 2]))) == pytest.approx(30.0, abs=1e-4)
+
+
+def test_the_global_choice_from_the_wrist_camera_or_both_views(box_scene):
+    """first_view "wrist": one view, from the home pose; "both": the static camera's and the
+    wrist's, and plan_views pools their grasps best first, every one checked against both clouds;
+    a round with the wrist camera only grasps the box."""
+    from vacgrasp_jax.grasping.loop import Env, RoundConfig, run_round
+    from vacgrasp_jax.grasping.policies import CollisionConfig
+
+    scene, library = box_scene
+    view = ViewConfig()
+    wrist = reactive.ApproachConfig(first_view="wrist")
+    (only,) = reactive.first_views(scene, library, view, wrist, seed=0)
+    np.testing.assert_allclose(only.pose, reactive.home_pose(wrist))
+    assert only.mask.any()
+    both = reactive.ApproachConfig(first_view="both", home_tilt_deg=30.0)
+    views = reactive.first_views(scene, library, view, both, seed=0)
+    assert len(views) == 2 and np.allclose(views[0].pose, view.pose())
+    policy = scorer_policy("toward", _toward(np.array([0.0, 0.0, 0.06])), "se3", 32,
+                           collision=CollisionConfig())  # fmt: skip
+    alone = [policy(v, s) for v, s in zip(views, (5, 6))]
+    pooled = reactive.plan_views(policy, views, seed=5)
+    assert pooled.n_candidates == sum(r.n_candidates for r in alone)
+    assert np.all(np.diff(pooled.scores) <= 0)
+    assert len(pooled.scores) <= sum(len(r.scores) for r in alone)  # the other cloud's checks
+    assert pooled.scores[0] == max(r.scores[0] for r in alone)
+    env = Env(library=library, approach=wrist, wrist_policy=policy)
+    result = run_round(policy, scene, env, RoundConfig(max_attempts=2), seed=1)
+    assert result.attempts[0].success
+
+
+def test_real_time_charges_the_planning_time_to_the_simulated_clock(box_scene):
+    """A wrist policy that takes 0.2 s a call: in real time each step it plans in lasts as
+    long, and the gripper moves (and the conveyor carries the clutter) as far as that time
+    allows; otherwise a step lasts 1/rate."""
+    import time as clock
+
+    scene, library = box_scene
+    inner = scorer_policy("toward", _toward(np.array([0.0, 0.0, 0.06])), "se2", 64, collision=None)
+
+    def slow(view, seed, truth=None):
+        clock.sleep(0.2)
+        return inner(view, seed, truth)
+
+    first = (np.array([0.0, 0.0, 0.06]), DOWN)
+    runs = {}
+    for realtime in (False, True):
+        config = reactive.ApproachConfig(mode="closed", realtime=realtime, conveyor=(0.01, 0.0))
+        runs[realtime] = reactive.approach_attempt(scene, library, first, slow, config)
+    ticks = np.diff([s["t"] for s in runs[False].steps])
+    np.testing.assert_allclose(ticks, 1 / 15, atol=1e-3)
+    steps = runs[True].steps
+    assert steps[0]["score"] is not None and steps[1]["t"] >= 0.2
+    assert len(steps) < len(runs[False].steps)  # fewer, longer steps to the same box
+    assert runs[True].carried[0] > 0.01 * steps[-1]["t"] - 1e-9

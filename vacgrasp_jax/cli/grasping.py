@@ -119,6 +119,11 @@ def add_benchmark(parser: argparse.ArgumentParser, common: argparse.ArgumentPars
                         help="rounds in this process or on Ray workers (serial: old name of local)")  # fmt: skip
     parser.add_argument("--workers", type=_positive_int, default=2, help="Ray workers (default 2)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--video", type=_positive_int, default=0, metavar="N",
+        help="also write the first N rounds as videos (videos/…/L{level}-{k}.gif): the static "
+        "and wrist views with the candidates and the target, and the gripper in the scene",
+    )  # fmt: skip
     parser.set_defaults(run=_cmd_benchmark)
 
 
@@ -203,6 +208,10 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
         args.backend = "local"
     config = _config(load_benchmark_config, args)
     out = _output_folder(args.out)
+    if args.video:
+        from vacgrasp_jax.grasping.video import headless_gl
+
+        headless_gl()  # before MuJoCo is first imported
     bars = []
 
     def bar(done: int, total: int):
@@ -216,7 +225,7 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     try:
         summary = run_benchmark(
             config, out, backend=args.backend, workers=args.workers, bar=bar,
-            progress=None if args.quiet else _progress,
+            progress=None if args.quiet else _progress, videos=args.video,
         )  # fmt: skip
     except PermissionError as error:
         raise CliError(f"{out}: cannot write: {error.strerror}") from None
@@ -227,7 +236,11 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
     else:
         print((out / "table.md").read_text(), end="")
-        print(f"{out}: {summary['rounds']} rounds; table.csv, table.md, attempts.jsonl, pictures/")
+        written = ["table.csv", "table.md", "attempts.jsonl", "pictures/"]
+        written += [name for name in ("levels.png", "motion.png", "motion.md")
+                    if (out / name).exists()]  # fmt: skip
+        written += ["videos/"] if args.video else []
+        print(f"{out}: {summary['rounds']} rounds; {', '.join(written)}")
     return 0
 
 

@@ -463,8 +463,13 @@ def _arms(config: BenchmarkConfig):
     return [(m, c) for m in config.methods.names for c in config.approach.conditions()]
 
 
+def _video_path(out: Path, method: str, level: int, k: int, condition: str = "") -> Path:
+    return out / "videos" / method / condition / f"L{level}-{k}.gif"
+
+
 def _run_one(config: BenchmarkConfig, library, scene: Scene, method: str, level: int, k: int,
-             condition: Condition | None = None):  # fmt: skip
+             condition: Condition | None = None, video: Path | None = None):  # fmt: skip
+    """One round as its record; with `video`, its video written there (`video.record_round`)."""
     condition = condition or config.approach.conditions()[0]
     policy = make_policy(
         method,
@@ -492,7 +497,13 @@ def _run_one(config: BenchmarkConfig, library, scene: Scene, method: str, level:
         max_consecutive_failures=config.rounds.max_consecutive_failures,
         max_attempts=config.rounds.max_attempts,
     )
-    result = run_round(policy, scene, env, rounds, seed=_round_seed(config, level, k))
+    seed = _round_seed(config, level, k)
+    if video is not None:
+        from vacgrasp_jax.grasping.video import record_round
+
+        result = record_round(policy, scene, env, video, rounds, seed=seed)
+    else:
+        result = run_round(policy, scene, env, rounds, seed=seed)
     return _round_record(result, method, level, k, scene, condition.name)
 
 
@@ -512,12 +523,18 @@ def _round_record(result: RoundResult, method: str, level: int, k: int, scene: S
     }
 
 
-def _pending(config, out: Path, scenes):
+def _every(config, scenes):
+    """Every round, as (method, condition, level, clutter, scene), levels first."""
     for level in config.scenes.levels:
         for k in range(config.scenes.n_clutters):
             for method, condition in _arms(config):
-                if not _round_path(out, method, level, k, condition.name).exists():
-                    yield method, condition, level, k, scenes[level, k]
+                yield method, condition, level, k, scenes[level, k]
+
+
+def _pending(config, out: Path, scenes):
+    for method, condition, level, k, scene in _every(config, scenes):
+        if not _round_path(out, method, level, k, condition.name).exists():
+            yield method, condition, level, k, scene
 
 
 def run_benchmark(
@@ -528,6 +545,7 @@ def run_benchmark(
     workers: int = 1,
     progress: Callable[[str], None] | None = None,
     bar: Callable[[int, int], Callable[[], None]] | None = None,
+    videos: int = 0,
 ) -> dict:
     """Run (or resume) the benchmark into `out`; returns the summary (see `summarize`).
 
@@ -540,6 +558,10 @@ def run_benchmark(
       progress: called with a line of text at each stage.
       bar: called once with (rounds done, rounds in all); returns a callable to call after each
         round (a tqdm bar's `update`).
+      videos: the first this many rounds (levels first, then clutters, methods and conditions)
+        are also written as videos, `videos/{method}/[{condition}/]L{level}-{k}.gif`
+        (`video.record_round`); a finished round without its video is run again to make it
+        (rounds are deterministic given their seeds).
     Raises:
       BenchmarkError: the folder holds another config, bad objects, no Ray.
     """
@@ -562,6 +584,8 @@ def run_benchmark(
     library, source = _objects(config)
     scenes = _make_scenes(config, library, source, out, say)
     todo = list(_pending(config, out, scenes))
+    filmed = list(itertools.islice(_every(config, scenes), videos))
+    keys = {(m, c.name, lv, k) for m, c, lv, k, _ in filmed}
     total = len(config.scenes.levels) * config.scenes.n_clutters * len(_arms(config))
     tick = bar(total - len(todo), total) if bar is not None else (lambda: None)
     if backend == "ray" and todo:
@@ -570,9 +594,18 @@ def run_benchmark(
         for method, condition, level, k, scene in todo:
             label = f"{method} {condition.name}".strip()
             say(f"round: {label}, level {level}, clutter {k + 1}")
-            record = _run_one(config, library, scene, method, level, k, condition)
+            video = None
+            if (method, condition.name, level, k) in keys:
+                video = _video_path(out, method, level, k, condition.name)
+            record = _run_one(config, library, scene, method, level, k, condition, video)
             write_json(_round_path(out, method, level, k, condition.name), record)
             tick()
+    for method, condition, level, k, scene in filmed:
+        video = _video_path(out, method, level, k, condition.name)
+        if not video.exists():
+            label = f"{method} {condition.name}".strip()
+            say(f"video: {label}, level {level}, clutter {k + 1}")
+            _run_one(config, library, scene, method, level, k, condition, video)
     return write_results(config, out, library)
 
 

@@ -533,13 +533,16 @@ class _Simulation:
                 qpos = self.model.jnt_qposadr[self.model.body_jntadr[b]]
                 self.data.qpos[qpos : qpos + 3] += delta
 
-    def gripper_contacts(self) -> tuple[np.ndarray, list[tuple[str, int | None]]]:
-        """The force the scene exerts on the gripper (3,) [N] in the world, summed over its
-        contacts, and each contact as (the gripper's part, "pad" or "body"; the object's index,
-        None for the table)."""
+    def gripper_contacts(
+        self, about=(0.0, 0.0, 0.0)
+    ) -> tuple[np.ndarray, list[tuple[str, int | None]]]:
+        """The wrench the scene exerts on the gripper, summed over its contacts: (6,) the force
+        [N] and its torque about the point `about` (3,) [N m], in the world; and each contact as
+        (the gripper's part, "pad" or "body"; the object's index, None for the table)."""
         mujoco, model, data = self.mujoco, self.model, self.data
         index = self._index
-        total, touches, local = np.zeros(3), [], np.zeros(6)
+        about = np.asarray(about, np.float64)
+        wrench, touches, local = np.zeros(6), [], np.zeros(6)
         for c in range(data.ncon):
             contact = data.contact[c]
             g1, g2 = int(contact.geom1), int(contact.geom2)
@@ -551,9 +554,11 @@ class _Simulation:
             # The contact frame's rows: the normal (from geom1 to geom2) and two tangents; the
             # force is what geom1 exerts on geom2.
             force = np.asarray(contact.frame).reshape(3, 3).T @ local[:3]
-            total += force if g2 in self.gripper_geoms else -force
+            force = force if g2 in self.gripper_geoms else -force
+            wrench[:3] += force
+            wrench[3:] += np.cross(np.asarray(contact.pos) - about, force)
             touches.append((part, index.get(int(model.geom_bodyid[other]))))
-        return total, touches
+        return wrench, touches
 
     def _geoms(self, i: int) -> np.ndarray:
         return np.flatnonzero(self.model.geom_bodyid == self.body_ids[i])

@@ -209,9 +209,11 @@ class ApproachResult:
       stopped: "contact" (the force threshold), "overshoot" (past the target without it),
         "collision" (the body touched something, or the gripper the table), or "steps".
       collided: what the gripper ran into, where it did: "table" or an object's index.
-      steps: one record a control step: time [s], the real pad's centre, the target, the
-        chosen candidate's score (None where the wrist saw nothing new), the force on the
-        gripper (3,) [N], and the seconds its observation and planning took.
+      steps: one record a control step: time [s], the real pad's centre and the gripper's
+        approach (its pose, up to the round pad's roll), the target, the chosen candidate's
+        score (None where the wrist saw nothing new), the wrench on the gripper (force (3,) [N],
+        torque (3,) about the pad's centre [N m]), and the seconds its observation and planning
+        took.
       scene: the scene as the gripper left it (objects it pushed moved, the conveyor's ride
         included).
       carried: (3,) [m] how far the conveyor carried the clutter during the approach.
@@ -468,7 +470,7 @@ def approach_attempt(
                 [math.cos(angle), math.sin(angle), 0]
             )
         quaternion = _quaternion(frame)
-        force = np.zeros(3)
+        wrench = np.zeros(6)
         for j in range(substeps):
             pad = start + drift + (believed - start) * (j + 1) / substeps
             sim.set_gripper(pad, quaternion)
@@ -476,7 +478,8 @@ def approach_attempt(
                 sim.shift(belt * timestep)
                 carried = carried + belt * timestep
             sim.mujoco.mj_step(sim.model, sim.data)
-            force, touches = sim.gripper_contacts()
+            wrench, touches = sim.gripper_contacts(about=pad)
+            force = wrench[:3]
             hits = ["table" if o is None else o for part, o in touches if part == "body"]
             below = _lowest(pad, frame, body) < 0.0
             if hits or below:
@@ -495,8 +498,10 @@ def approach_attempt(
         clock += substeps * timestep
         real = pad
         record.update(center=[round(float(x), 5) for x in real],
+                      approach=[round(float(x), 5) for x in frame[2]],
                       target=[round(float(x), 5) for x in target[0]], score=score,
-                      force=[round(float(x), 3) for x in force])  # fmt: skip
+                      force=[round(float(x), 3) for x in wrench[:3]],
+                      torque=[round(float(x), 4) for x in wrench[3:]])  # fmt: skip
         steps.append(record)
         if on_step is not None:
             on_step(record, observed, ranked, sim)
