@@ -15,6 +15,17 @@ writes:
   pictures/{method}/L{level}-{k}.png  the initial scene (top and side), attempts numbered and
                          coloured by outcome
 
+With an `[approach]` section the gripper moves to the grasp in the scene (`reactive`). Its
+`mode`, `offset_mm` and `conveyor_mm_s` may be lists: every combination (a condition) runs on
+the same clutters with the same seeds, its rounds under `rounds/{method}/{condition}/` (and its
+pictures likewise), a row each in the tables, and
+
+  levels.png             success per level, a bar per method and condition, the paper's figures
+                         as markers (the Fig. 17 form)
+  motion.png, motion.md  where an offset or a speed is swept: success over all levels against
+                         it, a line per mode (the Fig. 16 form)
+  videos/…/L{level}-{k}.gif  the first `videos` rounds filmed (`video.record_round`)
+
 A round's file is written atomically when it ends: killed and restarted with the same config and
 folder, the benchmark skips finished rounds and ends with the same files (rounds are
 deterministic given their seeds). Rounds are independent: `backend="ray"` runs them on Ray
