@@ -180,7 +180,9 @@ def test_a_round_moves_the_gripper_and_logs_every_control_step(box_scene):
     assert attempt.success and result.removed == ("box",)
     log = attempt.outcome["approach"]
     assert log["stopped"] == "contact" and len(log["steps"]) >= 10
-    assert {"t", "center", "approach", "target", "score", "force", "torque", "plan_s"} <= log["steps"][0].keys()
+    assert {"t", "center", "approach", "target", "score", "force", "torque", "plan_s"} <= log[
+        "steps"
+    ][0].keys()
     assert "approach" in attempt.seconds
 
 
@@ -211,11 +213,11 @@ def test_the_closed_loop_follows_a_clutter_on_a_conveyor(box_scene):
 
 def test_the_wrist_cameras_home_looks_at_the_tables_centre():
     down = reactive.home_pose(reactive.ApproachConfig())
-    np.testing.assert_allclose(down[:3, 3], [0.0, 0.0, 0.55], atol=1e-6)
+    np.testing.assert_allclose(down[:3, 3], [0.0, 0.0, 0.80], atol=1e-6)
     np.testing.assert_allclose(down[:3, 2], [0.0, 0.0, -1.0], atol=1e-6)
     aside = reactive.home_pose(reactive.ApproachConfig(home_tilt_deg=30.0))
     eye = aside[:3, 3]
-    assert np.linalg.norm(eye) == pytest.approx(0.55) and eye[1] < 0  # from −y
+    assert np.linalg.norm(eye) == pytest.approx(0.80) and eye[1] < 0  # from −y
     np.testing.assert_allclose(aside[:3, 2], -eye / np.linalg.norm(eye), atol=1e-6)
     assert float(np.degrees(np.arccos(-aside[2, 2]))) == pytest.approx(30.0, abs=1e-4)
 

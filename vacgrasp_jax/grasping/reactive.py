@@ -66,6 +66,7 @@ from vacgrasp_jax.world.camera import Camera, look_at
 
 __all__ = [
     "WRIST_L515",
+    "WRIST_L515_HOME",
     "ApproachConfig",
     "ApproachError",
     "ApproachResult",
@@ -95,6 +96,12 @@ WRIST_L515 = Camera(
 )
 
 
+# The same camera at half its depth resolution, for the view from its home pose that a global
+# choice is planned on (the whole table, once an attempt): 2.2 mm a pixel from 0.8 m.
+WRIST_L515_HOME = WRIST_L515.replace(width=512, height=384, fx=2 * WRIST_L515.fx,
+                                     fy=2 * WRIST_L515.fy, cx=255.5, cy=191.5)  # fmt: skip
+
+
 class ApproachError(VacgraspError, ValueError):
     """A bad approach configuration."""
 
@@ -108,7 +115,10 @@ class ApproachConfig:
       first_view: where the global choice is planned: "static" (the static camera), "wrist"
         (the wrist camera at `home_pose`: the wrist camera only) or "both" (the two views'
         candidates pooled, each checked against both clouds: multi-view).
-      home_distance: [m] the wrist camera's distance from the table's centre at its home pose.
+      home_distance: [m] the wrist camera's distance from the table's centre at its home pose
+        (0.8 m: its 70° × 55° sees the whole 0.8 m table).
+      home_camera: the wrist camera's intrinsics there (its half resolution: the view is taken
+        once an attempt).
       home_tilt_deg: [deg] its tilt there from straight down, toward +y (tilted, it sees the
         objects' sides facing -y, which a static camera above does not; an SE(2) grasp planned
         on its view approaches along its axis).
@@ -143,7 +153,8 @@ class ApproachConfig:
 
     mode: Literal["closed", "open"] = "closed"
     first_view: Literal["static", "wrist", "both"] = "static"
-    home_distance: float = 0.55
+    home_distance: float = 0.80
+    home_camera: Camera = WRIST_L515_HOME
     home_tilt_deg: float = 0.0
     realtime: bool = False
     rate: float = 15.0
@@ -333,7 +344,7 @@ def first_views(scene: Scene, library, view: ViewConfig, config: ApproachConfig 
     if which in ("static", "both"):
         views.append(observe_scene(scene, library, view, seed, n_faces))
     if which in ("wrist", "both"):
-        wrist = dataclasses.replace(view, camera=config.camera)
+        wrist = dataclasses.replace(view, camera=config.home_camera)
         noise = int(np.random.SeedSequence([seed, 1]).generate_state(1)[0])
         views.append(observe_scene(scene, library, wrist, noise, n_faces, pose=home_pose(config)))
     return views
