@@ -175,6 +175,24 @@ def _bad_inputs(tmp_path: Path) -> dict[str, list[str]]:
             "--out",
             str(tmp_path / "b"),
         ],
+        "no videos": [
+            "benchmark",
+            "--config",
+            DYNAMIC,
+            "--video",
+            "0",
+            "--out",
+            str(tmp_path / "b"),
+        ],
+        "a mode twice": [
+            "benchmark",
+            "--config",
+            DYNAMIC,
+            "--set",
+            'approach.mode=["open", "open"]',
+            "--out",
+            str(tmp_path / "b"),
+        ],
     }
 
 

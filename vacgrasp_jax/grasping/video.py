@@ -109,7 +109,7 @@ def _draw_view(ax, view, ranked, target, title: str, zoom: bool = False) -> None
         uv = _project(view, ranked.centers)
         dots = ax.scatter(uv[:, 0], uv[:, 1], c=ranked.scores, cmap="viridis", vmin=0, vmax=1,
                           s=10, edgecolors="none")  # fmt: skip
-        ax.figure.colorbar(dots, ax=ax, fraction=0.04, pad=0.01, label="q̂")
+        ax.figure.colorbar(dots, ax=ax, fraction=0.035, pad=0.01)
     if target is not None:
         u, v = _project(view, np.asarray(target)[None])[0]
         ax.scatter([u], [v], s=120, facecolors="none", edgecolors="r", linewidths=1.5)
@@ -208,6 +208,8 @@ class _Recorder:
             if self._renderer is None or self._renderer[0] is not sim.model:
                 width, height = self.size
                 renderer = mujoco.Renderer(sim.model, height, width)
+                sim.model.vis.headlight.ambient[:] = 0.45  # the default leaves the scene dark
+                sim.model.vis.headlight.diffuse[:] = 0.7
                 palette = colormaps["tab10"]
                 for i, body in enumerate(sim.body_ids):
                     for g in np.flatnonzero(sim.model.geom_bodyid == body):
