@@ -206,6 +206,8 @@ class _Recorder:
         mujoco = sim.mujoco
         try:
             if self._renderer is None or self._renderer[0] is not sim.model:
+                if self._renderer is not None:  # the last attempt's simulation: its GL context
+                    self._renderer[1].close()
                 width, height = self.size
                 renderer = mujoco.Renderer(sim.model, height, width)
                 sim.model.vis.headlight.ambient[:] = 0.45  # the default leaves the scene dark
@@ -246,7 +248,11 @@ def record_round(
     path = check_path(path)
     recorder = _Recorder(policy, size)
     step_env = dataclasses.replace(env, on_step=recorder.on_step)
-    result = run_round(recorder, scene, step_env, config, seed=seed,
-                       on_attempt=recorder.on_attempt)  # fmt: skip
+    try:
+        result = run_round(recorder, scene, step_env, config, seed=seed,
+                           on_attempt=recorder.on_attempt)  # fmt: skip
+    finally:
+        if recorder._renderer is not None:
+            recorder._renderer[1].close()
     write_video(recorder.frames, path, fps=fps, holds=recorder.holds)
     return result
