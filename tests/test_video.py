@@ -35,6 +35,7 @@ def _toward(point):
     return scorer
 
 
+@pytest.mark.slow  # a round filmed (~25 s)
 def test_a_rounds_video_holds_each_choice_each_control_step_and_each_verdict(tmp_path):
     scene, library = _box_scene()
     policy = scorer_policy("toward", _toward(np.array([0.0, 0.0, 0.06])), "se2", 32, collision=None)
