@@ -731,13 +731,13 @@ def _motion_panels(config: BenchmarkConfig, rows: list[dict]):
     against it, one series per method and mode, the other motion at its first value."""
     section = config.approach
     offsets, conveyors = _listed(section.offset_mm), _listed(section.conveyor_mm_s)
-    swept = [(key, label, values, other, first)
+    swept = [(key, label, other, first)
              for key, label, values, other, first in (
                  ("offset_mm", "‖P_σ‖ [mm / control step]", offsets, "conveyor_mm_s", conveyors[0]),
                  ("conveyor_mm_s", "conveyor [mm/s]", conveyors, "offset_mm", offsets[0]))
              if len(values) > 1]  # fmt: skip
     panels = []
-    for key, xlabel, values, other, first in swept:
+    for key, xlabel, other, first in swept:
         series = {}
         for method in config.methods.names:
             for mode in _listed(section.mode):
@@ -746,7 +746,7 @@ def _motion_panels(config: BenchmarkConfig, rows: list[dict]):
                 points = [
                     (r[key], r) for r in rows
                     if r["method"] == method and r["mode"] == mode and r["level"] == "all"
-                    and r[other] == first and r[key] in values
+                    and r[other] == first
                 ]  # fmt: skip
                 label = f"{method} {mode}" if len(config.methods.names) > 1 else mode
                 series[label] = sorted(points, key=lambda p: p[0])

@@ -1,8 +1,8 @@
 """The control step and a round of clutter removal.
 
 A control step is `state, attempt = step(policy, state, env)`: observe the scene from the static
-camera (or the wrist camera's home, or both: `ApproachConfig.first_view`), let the policy rank grasps, choose the best, act (the judge executes it on the true scene)
-and, on success, remove the object and let the rest settle again (`scenes.remove_object`). Each
+camera (or the wrist camera's home, or both: `ApproachConfig.first_view`), let the policy rank
+grasps, choose the best, act (the judge executes it on the true scene) and, on success, remove the object and let the rest settle again (`scenes.remove_object`). Each
 stage is timed. A failed attempt leaves the scene as it was (the judge lifts on a copy of the
 physics), so the next step sees the same objects with a fresh noise and candidate draw.
 

@@ -139,23 +139,28 @@ def collision_free(
     grasps: RankedGrasps, view: SceneView, config: CollisionConfig | None
 ) -> RankedGrasps:
     """`grasps` less those whose gripper collides with the view's cloud or the table (in order;
-    `config` None: all of them), the rejections counted by reason and the filter's time added."""
+    `config` None: all of them), the rejections counted by reason and the filter's time added
+    (to those of earlier filters: grasps may be checked against several views' clouds)."""
     if config is None or grasps.empty:
         return grasps
     clock = time.perf_counter()
     reasons = CollisionFilter.from_view(view, config).reasons(grasps.centers, grasps.approaches)
     keep = reasons == ""
     kinds, counts = np.unique(reasons[~keep], return_counts=True)
+    elapsed = time.perf_counter() - clock
     seconds = dict(grasps.seconds)
-    seconds["collision"] = time.perf_counter() - clock
-    seconds["total"] = seconds.get("total", 0.0) + seconds["collision"]
+    seconds["collision"] = seconds.get("collision", 0.0) + elapsed
+    seconds["total"] = seconds.get("total", 0.0) + elapsed
+    rejected = dict(grasps.n_rejected)
+    for kind, count in zip(kinds, counts):
+        rejected[str(kind)] = rejected.get(str(kind), 0) + int(count)
     return dataclasses.replace(
         grasps,
         centers=grasps.centers[keep],
         approaches=grasps.approaches[keep],
         scores=grasps.scores[keep],
         seconds=seconds,
-        n_rejected={str(k): int(c) for k, c in zip(kinds, counts)},
+        n_rejected=rejected,
     )
 
 

@@ -318,12 +318,10 @@ def _track(target, ranked, config: ApproachConfig):
     best = ranked.scores[0]
     ties = np.flatnonzero(ranked.scores >= best - config.tie)
     pick = ties[np.argmin(np.linalg.norm(ranked.centers[ties] - center, axis=1))]
-    residual = ranked.centers[pick] - center
     a = config.smoothing
-    new_center = center + a * residual
+    new_center = center + a * (ranked.centers[pick] - center)
     new_approach = approach + a * (ranked.approaches[pick] - approach)
-    target = (new_center, new_approach / np.linalg.norm(new_approach))
-    return target, float(ranked.scores[pick])
+    return (new_center, new_approach / np.linalg.norm(new_approach)), float(ranked.scores[pick])
 
 
 def home_pose(config: ApproachConfig) -> np.ndarray:
@@ -360,13 +358,9 @@ def plan_views(policy, views: list[SceneView], seed: int, truth=None) -> RankedG
     rankings = []
     for i, mine in enumerate(views):
         ranked = policy(mine, (seed + i) % 2**31, truth)
-        rejected, seconds = Counter(ranked.n_rejected), Counter(ranked.seconds)
         for other in views[:i] + views[i + 1 :]:
-            before = ranked.seconds.get("collision", 0.0)
             ranked = collision_free(ranked, other, collision)
-            rejected.update(ranked.n_rejected)
-            seconds["collision"] += ranked.seconds.get("collision", 0.0) - before
-        rankings.append(dataclasses.replace(ranked, n_rejected=dict(rejected), seconds=seconds))
+        rankings.append(ranked)
     scores = np.concatenate([r.scores for r in rankings])
     order = np.argsort(-scores, kind="stable")
     total_seconds, total_rejected = Counter(), Counter()
@@ -403,7 +397,7 @@ def approach_attempt(
     `late` [s]: how long ago the global choice's view was taken (real time: the conveyor went
     on meanwhile). `on_step(record, wrist_view, ranked, sim)` is called after each control step
     with its log record, the wrist view and its ranked candidates (None where there was none),
-    and the simulation (`reactive_video` draws them)."""
+    and the simulation (`video.record_round` draws them)."""
     if config.mode == "closed" and wrist_policy is None:
         raise ApproachError("approach_attempt: the closed loop needs a wrist_policy")
     rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))

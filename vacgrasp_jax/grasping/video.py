@@ -29,7 +29,7 @@ from matplotlib.figure import Figure
 from vacgrasp_jax.errors import VacgraspError
 from vacgrasp_jax.grasping.loop import Env, RoundConfig, RoundResult, run_round
 
-__all__ = ["VideoError", "headless_gl", "record_round", "write_video"]
+__all__ = ["VideoError", "check_path", "headless_gl", "record_round", "write_video"]
 
 _SUFFIXES = (".gif", ".mp4")
 
