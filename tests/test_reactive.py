@@ -5,13 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+from helpers import standing_scene, toward
 
 from vacgrasp_jax.geometry import frame_from_approach
 from vacgrasp_jax.grasping import reactive
 from vacgrasp_jax.grasping.judge import JudgeConfig, JudgeWorld
-from vacgrasp_jax.grasping.physics import mesh_hash
 from vacgrasp_jax.grasping.policies import scorer_policy
-from vacgrasp_jax.grasping.scenes import Scene, SceneObject
 from vacgrasp_jax.grasping.view import ViewConfig, observe_scene
 
 DOWN = np.array([0.0, 0.0, -1.0])
@@ -19,20 +18,9 @@ BOX = trimesh.creation.box([0.08, 0.08, 0.06])  # its top at z = 0.06 when it st
 TOWER = trimesh.creation.box([0.04, 0.04, 0.30])
 
 
-def _scene(*placed) -> tuple[Scene, dict]:
-    """Objects (name, mesh, (x, y)) standing upright on the table."""
-    library, objects = {}, []
-    for name, mesh, (x, y) in placed:
-        library[name] = mesh
-        z = -mesh.bounds[0, 2]
-        objects.append(SceneObject(name, mesh_hash(mesh), 1.0, 1.0, (x, y, z), (1.0, 0, 0, 0)))
-    scene = Scene(1, 0, "custom", tuple(objects), config={"pieces": "hull"})
-    return scene, library
-
-
 @pytest.fixture(scope="module")
 def box_scene():
-    return _scene(("box", BOX, (0.0, 0.0)))
+    return standing_scene(("box", BOX, (0.0, 0.0)))
 
 
 def test_wrist_camera_follows_the_gripper(box_scene):
@@ -110,7 +98,7 @@ def test_the_wrench_on_the_pad_has_the_torque_of_where_it_touches(box_scene):
 def test_a_collision_on_the_way_is_detected():
     """A tower beside the box: a tilted approach whose body passes through it is stopped as a
     collision, naming the tower; a straight one clears it."""
-    scene, library = _scene(("box", BOX, (0.0, 0.0)), ("tower", TOWER, (0.09, 0.0)))
+    scene, library = standing_scene(("box", BOX, (0.0, 0.0)), ("tower", TOWER, (0.09, 0.0)))
     tilted = np.array([-0.5, 0.0, -1.0]) / np.linalg.norm([-0.5, 0.0, -1.0])  # from over the tower
     config = reactive.ApproachConfig(mode="open")
     hit = reactive.approach_attempt(
@@ -123,25 +111,13 @@ def test_a_collision_on_the_way_is_detected():
     assert clear.stopped == "contact"
 
 
-def _toward(point):
-    """A scorer preferring candidates near `point` (no network)."""
-
-    def scorer(view, truth):
-        def score(centers, approaches, patches):
-            return -np.linalg.norm(np.asarray(centers) - point, axis=1)
-
-        return score
-
-    return scorer
-
-
 def test_closed_loop_follows_the_target_and_is_deterministic(box_scene):
     """With the paper's planar offsets the open loop lands where the offsets took it; the closed
     loop re-plans on the wrist views and lands nearer the point its scorer wants. Twice with the
     same seed: the same steps."""
     scene, library = box_scene
     want = np.array([0.0, 0.0, 0.06])
-    policy = scorer_policy("toward", _toward(want), "se2", n_candidates=64, collision=None)
+    policy = scorer_policy("toward", toward(want), "se2", n_candidates=64, collision=None)
     first = (want, DOWN)
     runs = {}
     for mode in ("open", "closed", "closed"):
@@ -172,7 +148,7 @@ def test_a_round_moves_the_gripper_and_logs_every_control_step(box_scene):
     from vacgrasp_jax.grasping.loop import Env, RoundConfig, run_round
 
     scene, library = box_scene
-    policy = scorer_policy("toward", _toward(np.array([0.0, 0.0, 0.06])), "se2", 64, collision=None)
+    policy = scorer_policy("toward", toward(np.array([0.0, 0.0, 0.06])), "se2", 64, collision=None)
     config = reactive.ApproachConfig(mode="closed", offset_mm=1.33)
     env = Env(library=library, approach=config, wrist_policy=policy)
     result = run_round(policy, scene, env, RoundConfig(max_attempts=2), seed=1)
@@ -238,7 +214,7 @@ def test_the_global_choice_from_the_wrist_camera_or_both_views(box_scene):
     both = reactive.ApproachConfig(first_view="both", home_tilt_deg=30.0)
     views = reactive.first_views(scene, library, view, both, seed=0)
     assert len(views) == 2 and np.allclose(views[0].pose, view.pose())
-    policy = scorer_policy("toward", _toward(np.array([0.0, 0.0, 0.06])), "se3", 32,
+    policy = scorer_policy("toward", toward(np.array([0.0, 0.0, 0.06])), "se3", 32,
                            collision=CollisionConfig())  # fmt: skip
     alone = [policy(v, s) for v, s in zip(views, (5, 6))]
     pooled = reactive.plan_views(policy, views, seed=5)
@@ -258,7 +234,7 @@ def test_real_time_charges_the_planning_time_to_the_simulated_clock(box_scene):
     import time as clock
 
     scene, library = box_scene
-    inner = scorer_policy("toward", _toward(np.array([0.0, 0.0, 0.06])), "se2", 64, collision=None)
+    inner = scorer_policy("toward", toward(np.array([0.0, 0.0, 0.06])), "se2", 64, collision=None)
 
     def slow(view, seed, truth=None):
         clock.sleep(0.2)

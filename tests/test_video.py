@@ -6,39 +6,20 @@ import warnings
 
 import numpy as np
 import pytest
+import trimesh
+from helpers import standing_scene, toward
 from PIL import Image
 
 from vacgrasp_jax.grasping import video
 from vacgrasp_jax.grasping.loop import Env, RoundConfig
 from vacgrasp_jax.grasping.policies import scorer_policy
 from vacgrasp_jax.grasping.reactive import ApproachConfig
-from vacgrasp_jax.grasping.scenes import Scene, SceneObject
-
-
-def _box_scene():
-    import trimesh
-
-    from vacgrasp_jax.grasping.physics import mesh_hash
-
-    box = trimesh.creation.box([0.08, 0.08, 0.06])
-    objects = (SceneObject("box", mesh_hash(box), 1.0, 1.0, (0.0, 0.0, 0.03), (1.0, 0, 0, 0)),)
-    return Scene(1, 0, "custom", objects, config={"pieces": "hull"}), {"box": box}
-
-
-def _toward(point):
-    def scorer(view, truth):
-        def score(centers, approaches, patches):
-            return -np.linalg.norm(np.asarray(centers) - point, axis=1)
-
-        return score
-
-    return scorer
 
 
 @pytest.mark.slow  # a round filmed (~25 s)
 def test_a_rounds_video_holds_each_choice_each_control_step_and_each_verdict(tmp_path):
-    scene, library = _box_scene()
-    policy = scorer_policy("toward", _toward(np.array([0.0, 0.0, 0.06])), "se2", 32, collision=None)
+    scene, library = standing_scene(("box", trimesh.creation.box([0.08, 0.08, 0.06]), (0, 0)))
+    policy = scorer_policy("toward", toward(np.array([0.0, 0.0, 0.06])), "se2", 32, collision=None)
     env = Env(library=library, approach=ApproachConfig(mode="closed"), wrist_policy=policy)
     path = tmp_path / "round.gif"
     with warnings.catch_warnings():
